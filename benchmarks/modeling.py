@@ -1,0 +1,98 @@
+"""Modeling speed against the issue's budgets; prints a table and writes benchmarks/results/modeling.json.
+
+    .venv/bin/python benchmarks/modeling.py [--shared ../shared]
+
+1. informative-prior fit (empirical Bayes + leave-one-user-out choice of the regulariser) over 10
+   users of 24 cells each (synthetic: random quadratic surfaces), budget 2 s;
+2. one full leave-one-user-out MSE-vs-n curve for WP on the published data (7 users, 50 subsets per
+   n), budget 60 s;
+3. s*(d) from a loaded model file, per call, budget 20 µs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from modeling.bpr import FeatureScaler
+from modeling.fitting import fit_user_model
+from modeling.louo import louo_curve
+from modeling.model_file import ScaleModel
+from modeling.priors import fit_informative_prior
+from modeling.published import load_published, published_dir
+
+RESULTS = Path(__file__).resolve().parent / "results" / "modeling.json"
+
+
+def _ten_users(rng: np.random.Generator) -> list[tuple[np.ndarray, np.ndarray]]:
+    scale, delay = np.meshgrid([0.1, 0.15, 0.2, 0.4, 0.7, 1.0], [0.0, 0.25, 0.5, 0.75])
+    Phi = FeatureScaler((0.1, 1.0), (0.0, 0.75)).features(scale.ravel(), delay.ravel())
+    beta = np.array([2.0, 1.0, -1.0, -0.5, -0.3, 0.2])
+    return [(Phi, Phi @ (beta + rng.normal(0, 0.3, 6)) + rng.normal(0, 0.2, len(Phi))) for _ in range(10)]
+
+
+def _best_of(repeats: int, fn) -> float:
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return min(times)
+
+
+def main(shared: Path) -> int:
+    datasets = _ten_users(np.random.default_rng(0))
+    prior_fit_s = _best_of(3, lambda: fit_informative_prior(datasets))
+    frame = load_published(published_dir(shared))
+    louo_s = _best_of(1, lambda: louo_curve(frame, "wp"))
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "colin.model.json"
+        fit_user_model(frame, "colin", metric="wp").save(path)
+        model = ScaleModel.load(path)
+    delays = [float(d) for d in np.random.default_rng(1).uniform(-0.1, 0.9, 100_000)]
+    lookup = model.optimal_scale
+    start = time.perf_counter()
+    for d in delays:
+        lookup(d)
+    lookup_us = (time.perf_counter() - start) / len(delays) * 1e6
+    rows = [
+        ("informative prior fit, 10 users", prior_fit_s, 2.0, "s"),
+        ("LOUO curve, wp, 7 users × 50 subsets", louo_s, 60.0, "s"),
+        ("s*(d) lookup from a loaded model", lookup_us, 20.0, "µs"),
+    ]
+    print(f"{'benchmark':40s} {'measured':>10s} {'budget':>8s}  ok")
+    for name, value, budget, unit in rows:
+        print(
+            f"{name:40s} {value:8.3g} {unit:2s} {budget:6g} {unit:2s}  {'yes' if value <= budget else 'NO'}"
+        )
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(
+        json.dumps(
+            {
+                "machine": {"python": platform.python_version(), "processor": platform.machine()},
+                "results": [
+                    {"name": n, "value": v, "unit": u, "budget": b, "within_budget": v <= b}
+                    for n, v, b, u in rows
+                ],
+            },
+            indent=1,
+        )
+        + "\n"
+    )
+    print(f"wrote {RESULTS}")
+    return 0 if all(v <= b for _, v, b, _ in rows) else 1
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--shared", type=Path, default=Path(__file__).resolve().parents[2] / "shared")
+    sys.exit(main(parser.parse_args().shared))

@@ -1,0 +1,233 @@
+"""Priors for the BPR model: the noninformative one and the empirical-Bayes informative one.
+
+Noninformative (ERRATA): V⁻¹ = 0, a = 0, b = −6, i.e. p(β, σ²) ∝ 1/σ². The posterior is proper only if
+the design has full rank 6 and N ≥ 7 (then b* = N − 6 ≥ 1); the predictive mean needs N ≥ 8 and its
+variance N ≥ 9; the evidence never exists. Failures raise ``ImproperPosteriorError``.
+
+Informative: type-II maximum likelihood of (m, V, a, b) over other users' datasets, using the exact
+log evidence, with V = LLᵀ (log-Cholesky: log of L's diagonal is free, so V stays positive definite)
+and log a, log b free. With fewer users than the 27 free parameters the evidence is maximised by a
+singular V, so the objective carries an inverse-Wishart-like penalty λ·(tr V⁻¹ + log|V|), finite only
+for positive definite V and smallest at V = I (V is σ²-relative, so unit-free); λ is chosen by
+leave-one-user-out held-out log evidence, which is the sum of one-step-ahead predictive log densities
+and so scores the prior at every training-set size from 0 to N − 1.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.optimize
+import scipy.special
+
+from modeling.bpr import N_FEATURES, NIG, ImproperPosteriorError
+
+Dataset = tuple[np.ndarray, np.ndarray]
+DEFAULT_REGULARISERS: tuple[float, ...] = (1.0, 0.1, 0.01, 0.001)
+MIN_NONINFORMATIVE_POINTS = N_FEATURES + 1
+
+_TRIL = np.tril_indices(N_FEATURES)
+_DIAG_IN_TRIL = np.flatnonzero(_TRIL[0] == _TRIL[1])
+_N_THETA = N_FEATURES + 2 + len(_TRIL[0])
+_LOG_BOUND = 12.0  # e^±12 spans every plausible a, b and Cholesky pivot of standardised data
+
+
+def noninformative() -> NIG:
+    return NIG(np.zeros(N_FEATURES), np.zeros((N_FEATURES, N_FEATURES)), 0.0, -float(N_FEATURES))
+
+
+def noninformative_posterior(Phi: np.ndarray, y: np.ndarray) -> NIG:
+    """OLS as a posterior; raises ``ImproperPosteriorError`` stating the exact condition that failed."""
+    n_points = len(y)
+    if n_points < MIN_NONINFORMATIVE_POINTS:
+        raise ImproperPosteriorError(
+            f"the noninformative prior needs at least {MIN_NONINFORMATIVE_POINTS} points for a proper "
+            f"posterior (8 for a predictive mean, 9 for its variance), got {n_points}"
+        )
+    posterior = noninformative().update(Phi, y)
+    posterior.require_proper()
+    return posterior
+
+
+@dataclass(frozen=True)
+class InformativePrior:
+    """The fitted prior, the chosen regulariser and the held-out score of every candidate."""
+
+    prior: NIG
+    regulariser: float
+    held_out_nll: dict[float, float]  # mean over left-out users of −log p(y_user | prior fit without them)
+
+
+def fit_informative_prior(
+    datasets: Sequence[Dataset],
+    *,
+    regularisers: Sequence[float] = DEFAULT_REGULARISERS,
+) -> InformativePrior:
+    """Empirical-Bayes prior from other users' (Phi, y) datasets; λ chosen by leave-one-user-out."""
+    if len(datasets) < 2:
+        raise ValueError(
+            f"an informative prior needs datasets of at least 2 other users, got {len(datasets)}"
+        )
+    if not regularisers or min(regularisers) <= 0:
+        raise ValueError(f"regularisers must be a non-empty list of values > 0, got {list(regularisers)}")
+    # work in standardised y: the optimum is equivariant (m and a carry the units, V is unit-free)
+    pooled = np.concatenate([y for _, y in datasets])
+    centre, spread = float(pooled.mean()), float(pooled.std()) or 1.0
+    stats = _SufficientStats.of([(Phi, (y - centre) / spread) for Phi, y in datasets])
+    theta = _initial_theta(stats)
+    held_out: dict[float, float] = {}
+    fitted: dict[float, np.ndarray] = {}
+    # strongest regulariser first: each fit warm-starts the next, weaker one
+    for lam in sorted(regularisers, reverse=True):
+        theta = fitted[lam] = _maximise(theta, stats, lam)
+        scores = []
+        for left_out in range(stats.n_users):
+            keep = np.arange(stats.n_users) != left_out
+            fold = _maximise(theta, stats.subset(keep), lam)
+            scores.append(-_log_evidences(fold, stats.subset(~keep))[0])
+        # back to original units: log p(y) = log p(y') − N log(spread)
+        held_out[lam] = float(np.mean(scores) + np.mean(stats.n) * math.log(spread))
+    best = min(held_out, key=held_out.__getitem__)
+    m, a, b, chol = _unpack(fitted[best])
+    m = m * spread
+    m[0] += centre  # feature 0 is the constant
+    prior = NIG.from_covariance(m, chol @ chol.T, a * spread**2, b)
+    return InformativePrior(prior, best, dict(sorted(held_out.items())))
+
+
+@dataclass(frozen=True)
+class _SufficientStats:
+    """Per-user ΦᵀΦ, Φᵀy, yᵀy, N: everything the evidence needs, stacked for vectorised evaluation."""
+
+    gram: np.ndarray  # (U, 6, 6)
+    phi_y: np.ndarray  # (U, 6)
+    yy: np.ndarray  # (U,)
+    n: np.ndarray  # (U,)
+
+    @classmethod
+    def of(cls, datasets: Sequence[Dataset]) -> _SufficientStats:
+        return cls(
+            np.stack([Phi.T @ Phi for Phi, _ in datasets]),
+            np.stack([Phi.T @ y for Phi, y in datasets]),
+            np.array([y @ y for _, y in datasets]),
+            np.array([len(y) for _, y in datasets], dtype=float),
+        )
+
+    @property
+    def gram_total(self) -> np.ndarray:
+        return self.gram.sum(axis=0)
+
+    @property
+    def n_users(self) -> int:
+        return len(self.n)
+
+    def subset(self, mask: np.ndarray) -> _SufficientStats:
+        return _SufficientStats(self.gram[mask], self.phi_y[mask], self.yy[mask], self.n[mask])
+
+
+def _unpack(theta: np.ndarray) -> tuple[np.ndarray, float, float, np.ndarray]:
+    chol = np.zeros((N_FEATURES, N_FEATURES))
+    chol[_TRIL] = theta[N_FEATURES + 2 :]
+    np.fill_diagonal(chol, np.exp(np.diag(chol)))
+    return theta[:N_FEATURES].copy(), math.exp(theta[N_FEATURES]), math.exp(theta[N_FEATURES + 1]), chol
+
+
+def _initial_theta(stats: _SufficientStats) -> np.ndarray:
+    gram = stats.gram.sum(axis=0)
+    # pooled least squares with a tiny ridge: defined even if the pooled design is rank deficient
+    m = np.linalg.solve(gram + 1e-6 * np.eye(N_FEATURES), stats.phi_y.sum(axis=0))
+    rss = stats.yy.sum() - 2 * m @ stats.phi_y.sum(axis=0) + m @ gram @ m
+    b = 4.0
+    a = b * max(rss / stats.n.sum(), 1e-3)
+    theta = np.zeros(_N_THETA)
+    theta[:N_FEATURES] = m
+    theta[N_FEATURES : N_FEATURES + 2] = math.log(a), math.log(b)
+    return theta  # L = I
+
+
+def _log_evidences(theta: np.ndarray, stats: _SufficientStats) -> np.ndarray:
+    return _evidence_terms(theta, stats, 0.0, gradient=False)[0]
+
+
+def _maximise(theta0: np.ndarray, stats: _SufficientStats, lam: float) -> np.ndarray:
+    bounds = [(None, None)] * N_FEATURES + [(-_LOG_BOUND, _LOG_BOUND)] * 2
+    bounds += [
+        (-_LOG_BOUND, _LOG_BOUND) if i in _DIAG_IN_TRIL else (None, None) for i in range(len(_TRIL[0]))
+    ]
+    result = scipy.optimize.minimize(
+        _negative_objective, theta0, args=(stats, lam), jac=True, method="L-BFGS-B", bounds=bounds
+    )
+    return result.x
+
+
+def _negative_objective(theta: np.ndarray, stats: _SufficientStats, lam: float) -> tuple[float, np.ndarray]:
+    logp, penalty, grad = _evidence_terms(theta, stats, lam, gradient=True)
+    return -(float(logp.sum()) - penalty), -grad
+
+
+def _evidence_terms(
+    theta: np.ndarray, stats: _SufficientStats, lam: float, *, gradient: bool
+) -> tuple[np.ndarray, float, np.ndarray]:
+    """Per-user log evidence, the penalty on V and the gradient of Σ log p − penalty w.r.t. θ.
+
+    Uses S = I + ΦVΦᵀ only through p×p identities: S⁻¹ = I − ΦV*Φᵀ (Woodbury), |S| = |V*⁻¹||V|.
+    """
+    m, a, b, chol = _unpack(theta)
+    chol_inv = np.linalg.inv(chol)
+    V_inv = chol_inv.T @ chol_inv
+    prec_post = V_inv + stats.gram
+    V_post = np.linalg.inv(prec_post)
+    gram_m = stats.gram @ m
+    g = stats.phi_y - gram_m  # Φᵀ(y − Φm)
+    V_post_g = (V_post @ g[:, :, None])[:, :, 0]
+    rr = stats.yy - 2 * (stats.phi_y @ m) + gram_m @ m
+    a_post = a + rr - np.sum(g * V_post_g, axis=1)
+    b_post = b + stats.n
+    logdet_V = 2.0 * float(np.log(np.diag(chol)).sum())
+    logdet_prec_post = np.linalg.slogdet(prec_post)[1]
+    logp = (
+        scipy.special.gammaln(b_post / 2)
+        - scipy.special.gammaln(b / 2)
+        + b / 2 * math.log(a)
+        - b_post / 2 * np.log(a_post)
+        - 0.5 * (logdet_prec_post + logdet_V)
+        - stats.n / 2 * math.log(math.pi)
+    )
+    penalty = lam * (float(np.trace(V_inv)) + logdet_V)
+    if not gradient:
+        return logp, penalty, np.empty(0)
+    u = g - (stats.gram @ V_post_g[:, :, None])[:, :, 0]  # ΦᵀS⁻¹(y − Φm)
+    weight = b_post / a_post
+    d_m = weight @ u
+    # Σ_u ΦᵀS⁻¹Φ with ΦᵀS⁻¹Φ = G − G V* G
+    phi_s_phi = stats.gram_total - np.sum(stats.gram @ V_post @ stats.gram, axis=0)
+    d_V = 0.5 * (u.T * weight) @ u - 0.5 * phi_s_phi + lam * (V_inv @ V_inv - V_inv)
+    d_log_a = float(np.sum(b / 2 - a * b_post / (2 * a_post)))
+    digamma_b = scipy.special.digamma(b / 2)
+    d_log_b = (
+        0.5
+        * b
+        * float(
+            np.sum(scipy.special.digamma(b_post / 2) - np.log(a_post))
+            + stats.n_users * (math.log(a) - digamma_b)
+        )
+    )
+    d_chol = 2.0 * d_V @ chol
+    d_chol_vec = d_chol[_TRIL]
+    d_chol_vec[_DIAG_IN_TRIL] *= np.diag(chol)  # chain rule through L_ii = exp(θ)
+    return logp, penalty, np.concatenate([d_m, [d_log_a, d_log_b], d_chol_vec])
+
+
+__all__ = [
+    "DEFAULT_REGULARISERS",
+    "MIN_NONINFORMATIVE_POINTS",
+    "Dataset",
+    "ImproperPosteriorError",
+    "InformativePrior",
+    "fit_informative_prior",
+    "noninformative",
+    "noninformative_posterior",
+]

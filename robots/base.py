@@ -1,0 +1,119 @@
+"""The plug-in interfaces: a follower backend and a leader device, each a config plus a class.
+
+Backends and devices are small and do no I/O: they never import zenoh, sleep or keep time. The
+runners in ``teleop_core`` own the bus, the rate, the watchdog and the safety limits, and pass the
+time in (``now_s``) so that the same classes run in live processes and in simulated-clock studies.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+from teleop_core.messages import FollowerState, TaskEventKind, TaskView
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    """A command as the backend sees it: where to go, and the operator's buttons."""
+
+    position: tuple[float, float, float]
+    orientation: tuple[float, float, float, float] | None = None
+    grip: float = 0.0
+    clicks: int = 0
+    engaged: bool = True
+    scale: float = 1.0
+
+
+@dataclass(frozen=True)
+class BackendState:
+    position: tuple[float, float, float]
+    orientation: tuple[float, float, float, float] | None = None
+    grip: float = 0.0
+    task: TaskView | None = None
+    flags: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class TaskOccurrence:
+    """A task event as the backend reports it; the runner stamps and publishes it."""
+
+    kind: TaskEventKind
+    trial: int
+    targets: tuple[tuple[float, float, float], ...] = ()
+    position: tuple[float, float, float] | None = None
+    metrics: dict[str, float] = field(default_factory=dict)
+
+
+class FollowerBackend(ABC):
+    name: ClassVar[str]
+    config_class: ClassVar[type]
+
+    def __init__(self, config: Any) -> None:
+        self.config = config
+
+    def __str__(self) -> str:
+        return f"{self.name} {type(self).__name__}"
+
+    @abstractmethod
+    def reset(self, now_s: float) -> None: ...
+
+    @abstractmethod
+    def apply(self, setpoint: Setpoint, now_s: float) -> Setpoint:
+        """Take a new setpoint; returns what was actually applied after clamping."""
+
+    @abstractmethod
+    def step(self, dt_s: float, now_s: float) -> None: ...
+
+    @abstractmethod
+    def state(self) -> BackendState: ...
+
+    def take_events(self) -> list[TaskOccurrence]:
+        return []
+
+    @property
+    def finished(self) -> bool:
+        """True once the backend's task has nothing left to do."""
+        return False
+
+    def close(self) -> None:
+        return None
+
+
+@dataclass(frozen=True)
+class DeviceSample:
+    position: tuple[float, float, float]
+    orientation: tuple[float, float, float, float] | None = None
+    grip: float = 0.0
+    clutch: bool = False
+    clicks: int = 0
+
+
+class LeaderDevice(ABC):
+    name: ClassVar[str]
+    config_class: ClassVar[type]
+
+    def __init__(self, config: Any) -> None:
+        self.config = config
+
+    def __str__(self) -> str:
+        return f"{self.name} {type(self).__name__}"
+
+    @property
+    @abstractmethod
+    def rate_hz(self) -> float: ...
+
+    @abstractmethod
+    def reset(self, now_s: float) -> None: ...
+
+    def observe(self, feedback: FollowerState, *, rtt_s: float | None, now_s: float) -> None:
+        """The delayed follower state, as the operator would see it; ``rtt_s`` on the leader's clock."""
+        return None
+
+    @abstractmethod
+    def sample(self, now_s: float) -> DeviceSample | None:
+        """The device's input now, or None once it has nothing more to send."""
+
+    def close(self) -> None:
+        return None

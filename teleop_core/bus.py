@@ -1,0 +1,160 @@
+"""The bus: Zenoh session setup, publishers, subscribers and liveliness. The only module that imports zenoh.
+
+Every process opens one session with ``with open_bus(config) as bus:`` and declares everything inside
+it. Callbacks run on Zenoh's threads while holding the GIL, so the handlers given to ``subscribe``
+must be tiny: decode, store, notify.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import zenoh
+
+from teleop_core import keys
+from teleop_core.messages import Message, encode
+
+log = logging.getLogger(__name__)
+
+Mode = Literal["peer", "client", "router"]
+# Peers retry quickly so that a role started before its peers connects within a second of them
+# appearing (Zenoh's default back-off grows to 4 s).
+_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    session: str = "default"
+    mode: Mode = "peer"
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    multicast_scouting: bool = True
+    zenoh_config: Path | None = None
+    overrides: tuple[str, ...] = ()  # "KEY:JSON5VALUE", applied last
+
+    def __post_init__(self) -> None:
+        keys.check_segment(self.session, "session")
+        if self.mode not in ("peer", "client", "router"):
+            raise ValueError(f"mode must be peer, client or router, got {self.mode!r}")
+        if self.mode == "client" and not self.connect:
+            raise ValueError("client mode needs --connect ENDPOINT (the router to use)")
+        for override in self.overrides:
+            if ":" not in override:
+                raise ValueError(f"--cfg takes KEY:VALUE, got {override!r}")
+
+
+def zenoh_config(config: BusConfig) -> zenoh.Config:
+    conf = zenoh.Config.from_file(str(config.zenoh_config)) if config.zenoh_config else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(config.mode))
+    if config.connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(config.connect)))
+        conf.insert_json5("connect/retry", json.dumps(_RETRY))
+    if config.listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(config.listen)))
+    if not config.multicast_scouting:
+        conf.insert_json5("scouting/multicast/enabled", "false")
+    for override in config.overrides:
+        key, value = override.split(":", 1)
+        conf.insert_json5(key, value)
+    return conf
+
+
+class Publisher:
+    """Publishes messages of one type on one key."""
+
+    def __init__(self, publisher: zenoh.Publisher) -> None:
+        self._publisher = publisher
+
+    def put(self, message: Message) -> None:
+        self._publisher.put(encode(message))
+
+    def put_bytes(self, payload: bytes) -> None:
+        self._publisher.put(payload)
+
+
+class Bus:
+    def __init__(self, session: zenoh.Session, config: BusConfig) -> None:
+        self.session = session
+        self.config = config
+        self._handles: list[object] = []  # dropping a Zenoh handle undeclares it: keep them all
+
+    def publisher(self, key: str, *, reliable: bool = False) -> Publisher:
+        """``reliable`` blocks instead of dropping under congestion: for events that must not be lost.
+
+        Streams (samples, commands, states) are latest-wins and use DROP with express delivery.
+        """
+        publisher = self.session.declare_publisher(
+            key,
+            express=not reliable,
+            priority=zenoh.Priority.REAL_TIME if not reliable else zenoh.Priority.DATA,
+            congestion_control=zenoh.CongestionControl.BLOCK if reliable else zenoh.CongestionControl.DROP,
+        )
+        self._handles.append(publisher)
+        return Publisher(publisher)
+
+    def subscribe(self, key: str, handler: Callable[[str, bytes], None]) -> None:
+        """Call ``handler(key, payload)`` on a Zenoh thread for every sample on ``key``."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            handler(str(sample.key_expr), sample.payload.to_bytes())
+
+        self._handles.append(self.session.declare_subscriber(key, on_sample))
+
+    def declare_alive(self, role: str, process_id: str) -> None:
+        self._handles.append(
+            self.session.liveliness().declare_token(keys.alive(self.config.session, role, process_id))
+        )
+
+    def alive(self, timeout_s: float = 1.0) -> set[str]:
+        """Keys of the liveliness tokens currently on the bus, as ``<role>/<id>``."""
+        prefix = f"{keys.ROOT}/{self.config.session}/alive/"
+        replies = self.session.liveliness().get(keys.alive_any(self.config.session), timeout=timeout_s)
+        return {str(r.ok.key_expr).removeprefix(prefix) for r in replies if r.ok is not None}
+
+    def wait_alive(
+        self, wanted: set[str], *, timeout_s: float, stop: threading.Event | None = None
+    ) -> set[str]:
+        """Wait until every ``<role>/<id>`` in ``wanted`` is alive; returns those still missing."""
+        deadline = time.monotonic() + timeout_s
+        missing = set(wanted)
+        while missing and time.monotonic() < deadline and not (stop and stop.is_set()):
+            missing = wanted - self.alive(timeout_s=0.5)
+            if missing:
+                time.sleep(0.1)
+        return missing
+
+
+@contextmanager
+def open_bus(config: BusConfig, *, stop: threading.Event | None = None) -> Iterator[Bus]:
+    """Open a session; a client waits (retrying every 0.2 s) until its router is reachable."""
+    conf = zenoh_config(config)
+    while True:
+        try:
+            session = zenoh.open(conf)
+            break
+        except zenoh.ZError as exc:
+            if config.mode != "client" or (stop is not None and stop.is_set()):
+                raise ConnectionError(f"cannot open a Zenoh {config.mode} session: {exc}") from None
+            log.info("waiting for a router at %s", ", ".join(config.connect))
+            time.sleep(0.2)
+            conf = zenoh_config(config)
+    log.info(
+        "zenoh %s session %s (session %r, connect %s, listen %s)",
+        config.mode,
+        session.zid(),
+        config.session,
+        list(config.connect) or "scouting",
+        list(config.listen) or "default",
+    )
+    try:
+        yield Bus(session, config)
+    finally:
+        session.close()

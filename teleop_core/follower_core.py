@@ -1,0 +1,141 @@
+"""The follower runner's logic around any backend: watchdog, resume without a jump, speed limit.
+
+A command older than ``watchdog_s`` makes the follower hold where it is. When commands come back,
+the follower re-bases on them: it keeps the offset between where it is and what the first new
+command asks, so a hold (a dead gateway, a lost stretch of the stream) never ends in a jump. Pure
+and clock-injected, like the gateway core.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+
+from robots.base import FollowerBackend, Setpoint
+from teleop_core.messages import FollowerCommand, FollowerState, TaskEvent
+from teleop_core.rejects import RejectCounter
+
+log = logging.getLogger(__name__)
+
+
+class FollowerCore:
+    def __init__(
+        self,
+        backend: FollowerBackend,
+        *,
+        sender: str,
+        watchdog_s: float,
+        max_speed: float | None = None,
+        now_s: float,
+    ) -> None:
+        if not watchdog_s > 0:
+            raise ValueError(f"watchdog_s must be > 0, got {watchdog_s}")
+        if max_speed is not None and not max_speed > 0:
+            raise ValueError(f"max_speed must be > 0 (units/s) or unset, got {max_speed}")
+        self.backend = backend
+        self.sender = sender
+        self.watchdog_s = watchdog_s
+        self.max_speed = max_speed
+        self.rejects = RejectCounter(f"follower {sender}")
+        backend.reset(now_s)
+        self.holding = True  # until the first command
+        self._offset = np.zeros(3)
+        self._position = np.array(backend.state().position, dtype=float)
+        self._last: FollowerCommand | None = None
+        self._applied: Setpoint | None = None
+        self._last_command_s = -math.inf
+        self._applied_s: float | None = None
+        self._limited = False
+        self.commands_applied = 0
+        self._seq = {"state": 0, "event": 0}
+
+    def on_command(self, command: FollowerCommand, now_s: float) -> None:
+        target = np.asarray(command.position, dtype=float)
+        if self.holding:
+            self._offset = self._position - target
+            self.holding = False
+            if self._last is not None:
+                log.info(
+                    "%s resumes after a hold, re-based by %s", self.sender, np.round(self._offset, 4).tolist()
+                )
+        target = target + self._offset
+        self._limited = False
+        if self.max_speed is not None and self._applied_s is not None:
+            step = target - self._position
+            allowed = self.max_speed * max(now_s - self._applied_s, 0.0)
+            norm = float(np.linalg.norm(step))
+            if norm > allowed:
+                target = self._position + step * (allowed / norm)
+                self._limited = True
+        self._applied = self.backend.apply(
+            Setpoint(
+                position=(float(target[0]), float(target[1]), float(target[2])),
+                orientation=command.orientation,
+                grip=command.grip,
+                clicks=command.clicks,
+                engaged=command.engaged,
+                scale=command.scale,
+            ),
+            now_s,
+        )
+        self._position = np.array(self._applied.position, dtype=float)
+        self._last = command
+        self._last_command_s = self._applied_s = now_s
+        self.commands_applied += 1
+
+    def tick(self, dt_s: float, now_s: float) -> FollowerState:
+        """One control cycle: check the watchdog, step the backend, report its state."""
+        if not self.holding and now_s - self._last_command_s > self.watchdog_s:
+            self.holding = True
+            log.warning(
+                "%s holding: no command for %.0f ms (watchdog %.0f ms)",
+                self.sender,
+                (now_s - self._last_command_s) * 1e3,
+                self.watchdog_s * 1e3,
+            )
+        self.backend.step(dt_s, now_s)
+        state = self.backend.state()
+        self._position = np.array(state.position, dtype=float)
+        self._seq["state"] += 1
+        last = self._last
+        flags = state.flags + (("speed_limited",) if self._limited else ())
+        return FollowerState(
+            sender=self.sender,
+            seq=self._seq["state"],
+            t_s=now_s,
+            position=state.position,
+            orientation=state.orientation,
+            grip=state.grip,
+            holding=self.holding,
+            engaged=last.engaged if last else False,
+            scale=last.scale if last else 1.0,
+            commands_applied=self.commands_applied,
+            rejected=self.rejects.total,
+            command_seq=last.seq if last else None,
+            leader_seq=last.leader_seq if last else None,
+            leader_t_s=last.leader_t_s if last else None,
+            gateway_t_s=last.gateway_t_s if last else None,
+            applied_t_s=self._applied_s,
+            task=state.task,
+            flags=flags,
+        )
+
+    def take_events(self, now_s: float) -> list[TaskEvent]:
+        events = []
+        for occurrence in self.backend.take_events():
+            self._seq["event"] += 1
+            events.append(
+                TaskEvent(
+                    sender=self.sender,
+                    seq=self._seq["event"],
+                    t_s=now_s,
+                    kind=occurrence.kind,
+                    trial=occurrence.trial,
+                    targets=occurrence.targets,
+                    position=occurrence.position,
+                    metrics=occurrence.metrics,
+                )
+            )
+        return events

@@ -1,0 +1,156 @@
+"""The gateway's logic: delay lines both ways, motion scaling with clutch, RTT and the scale policy.
+
+Pure and clock-injected: the process shell (``roles/gateway.py``) feeds it messages with their
+arrival time and calls ``release`` when ``next_due_s`` comes; an offline study drives it the same
+way from a simulated clock.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+from teleop_core.delay_line import DelayLine
+from teleop_core.messages import FollowerCommand, FollowerState, GatewayStatus, LeaderSample, TaskEvent
+from teleop_core.rejects import RejectCounter
+from teleop_core.rtt import RttFilter
+from teleop_core.scaling import MotionScaler, ScalePolicy
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Feedback:
+    """A follower state on its way back to the leader, carried as the bytes that travelled."""
+
+    state: FollowerState
+    payload: bytes
+
+
+class GatewayCore:
+    def __init__(
+        self,
+        *,
+        sender: str,
+        forward: DelayLine[LeaderSample],
+        back: DelayLine[Feedback],
+        policy: ScalePolicy,
+        now_s: float,
+    ) -> None:
+        self.sender = sender
+        self.forward = forward
+        self.back = back
+        self.policy = policy
+        self.rejects = RejectCounter(f"gateway {sender}")
+        self.rtt = RttFilter()
+        self.trial = 0
+        self.scaler = MotionScaler(policy.scale_for(trial=0, rtt_s=None, now_s=now_s))
+        self._seq = {"command": 0, "status": 0}
+        self._follower_known = False
+        self._last_sample: LeaderSample | None = None
+        self._last_heard_s = {"leader": -1e9, "follower": -1e9}
+        self.forwarded = 0
+        self.returned = 0
+        self.last_forward_delay_s: float | None = None
+        self.last_return_delay_s: float | None = None
+
+    # --- arrivals -------------------------------------------------------------------------------
+    def on_sample(self, sample: LeaderSample, now_s: float) -> float | None:
+        """Queue a leader sample; returns its due time (None if the emulated link lost it)."""
+        self._last_heard_s["leader"] = now_s
+        return self.forward.push(sample, now_s)
+
+    def on_state(self, state: FollowerState, payload: bytes, now_s: float) -> float | None:
+        self._last_heard_s["follower"] = now_s
+        if not self._follower_known:
+            # start following from where the follower is, so its first command does not move it
+            self._follower_known = True
+            self.scaler.restart(state.position)
+            log.info("following %s from %s", state.sender, tuple(round(c, 4) for c in state.position))
+        return self.back.push(Feedback(state, payload), now_s)
+
+    def on_task_event(self, event: TaskEvent, now_s: float) -> None:
+        if event.kind == "trial_start":
+            self.trial = event.trial
+            self.update_scale(now_s)
+
+    # --- releases -------------------------------------------------------------------------------
+    def next_due_s(self) -> float | None:
+        dues = [d for d in (self.forward.next_due_s(), self.back.next_due_s()) if d is not None]
+        return min(dues) if dues else None
+
+    def release(self, now_s: float) -> tuple[list[FollowerCommand], list[bytes]]:
+        """Everything due now: commands for the follower and feedback payloads for the leader."""
+        commands = [
+            self._command(released.item, released.pushed_s, now_s) for released in self.forward.pop_due(now_s)
+        ]
+        if commands:
+            self.last_forward_delay_s = now_s - commands[-1].gateway_t_s
+        feedback = []
+        for released in self.back.pop_due(now_s):
+            state = released.item.state
+            if state.gateway_t_s is not None and state.gateway_t_s <= now_s:
+                self.rtt.add(sent_s=state.gateway_t_s, now_s=now_s)
+            self.last_return_delay_s = released.delay_s
+            feedback.append(released.item.payload)
+        self.forwarded += len(commands)
+        self.returned += len(feedback)
+        return commands, feedback
+
+    def _command(self, sample: LeaderSample, arrived_s: float, now_s: float) -> FollowerCommand:
+        self._last_sample = sample
+        position = self.scaler.update(sample.position, clutch=sample.clutch)
+        self._seq["command"] += 1
+        return FollowerCommand(
+            sender=self.sender,
+            seq=self._seq["command"],
+            t_s=now_s,
+            position=(float(position[0]), float(position[1]), float(position[2])),
+            orientation=sample.orientation,
+            grip=sample.grip,
+            clicks=sample.clicks,
+            engaged=not sample.clutch,
+            scale=self.scaler.scale,
+            leader=sample.sender,
+            leader_seq=sample.seq,
+            leader_t_s=sample.t_s,
+            gateway_t_s=arrived_s,
+        )
+
+    # --- policy and status ----------------------------------------------------------------------
+    def update_scale(self, now_s: float) -> None:
+        scale = self.policy.scale_for(trial=self.trial, rtt_s=self.rtt.filtered_s, now_s=now_s)
+        if scale != self.scaler.scale:
+            log.info(
+                "scale %.3f -> %.3f (policy %s, trial %d, rtt %s)",
+                self.scaler.scale,
+                scale,
+                self.policy.name,
+                self.trial,
+                "unknown" if self.rtt.filtered_s is None else f"{self.rtt.filtered_s * 1e3:.1f} ms",
+            )
+            self.scaler.set_scale(scale)
+
+    def status(self, now_s: float) -> GatewayStatus:
+        self.update_scale(now_s)
+        self._seq["status"] += 1
+        heard = all(now_s - t < 1.0 for t in self._last_heard_s.values())
+        return GatewayStatus(
+            sender=self.sender,
+            seq=self._seq["status"],
+            t_s=now_s,
+            rtt_s=self.rtt.filtered_s,
+            rtt_last_s=self.rtt.last_s,
+            nominal_rtt_s=self.forward.model.nominal_s + self.back.model.nominal_s,
+            forward_delay_s=self.last_forward_delay_s,
+            return_delay_s=self.last_return_delay_s,
+            scale=self.scaler.scale,
+            policy=self.policy.name,
+            engaged=self._last_sample is not None and not self._last_sample.clutch,
+            following=heard,
+            forwarded=self.forwarded,
+            returned=self.returned,
+            dropped_forward=self.forward.dropped,
+            dropped_return=self.back.dropped,
+            rejected=dict(self.rejects.counts),
+        )

@@ -1,0 +1,59 @@
+"""Key expressions: the only place they are built.
+
+Form: ``telescale/<session>/<role>/<id>/<topic>``; segments are lowercase ``[a-z0-9_-]`` and are
+validated here, so a typo in a session or device id fails at start-up, not as silence on the bus.
+Wildcards appear only in the subscription helpers (``*_any``, ``session_all``).
+"""
+
+from __future__ import annotations
+
+import re
+
+ROOT = "telescale"
+_SEGMENT = re.compile(r"^[a-z0-9_-]{1,64}$")
+
+
+def check_segment(value: str, what: str) -> str:
+    if not _SEGMENT.match(value):
+        raise ValueError(f"{what} must be 1-64 characters of [a-z0-9_-], got {value!r}")
+    return value
+
+
+def _key(session: str, *parts: str) -> str:
+    return "/".join((ROOT, check_segment(session, "session"), *parts))
+
+
+def leader_sample(session: str, leader_id: str) -> str:
+    return _key(session, "leader", check_segment(leader_id, "leader id"), "sample")
+
+
+def leader_feedback(session: str, leader_id: str) -> str:
+    return _key(session, "leader", check_segment(leader_id, "leader id"), "feedback")
+
+
+def follower_command(session: str, follower_id: str) -> str:
+    return _key(session, "follower", check_segment(follower_id, "follower id"), "command")
+
+
+def follower_state(session: str, follower_id: str) -> str:
+    return _key(session, "follower", check_segment(follower_id, "follower id"), "state")
+
+
+def gateway_status(session: str) -> str:
+    return _key(session, "gateway", "status")
+
+
+def task_events(session: str) -> str:
+    return _key(session, "task", "events")
+
+
+def alive(session: str, role: str, process_id: str) -> str:
+    return _key(session, "alive", check_segment(role, "role"), check_segment(process_id, "process id"))
+
+
+def alive_any(session: str) -> str:
+    return _key(session, "alive", "**")
+
+
+def session_all(session: str) -> str:
+    return _key(session, "**")

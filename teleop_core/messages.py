@@ -1,0 +1,185 @@
+"""Every message on the bus: one typed definition each, validated on decode.
+
+JSON on the wire (any Zenoh subscriber can read it, MCAP stores the bytes as they travelled). Each
+struct is tagged with its type name, so a message of the wrong type on a key fails to decode, and
+its JSON Schema (``json_schema``) is what the recorder stores beside the channel.
+
+Non-finite numbers cannot pass: the encoder writes NaN as ``null`` and every float field is bounded,
+so ``null``, ``Infinity`` and ``1e999`` are all rejected by ``decode``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Any, Literal, TypeVar
+
+import msgspec
+from msgspec import Meta, Struct
+
+MAX_COORD = 1e6  # px or m; far outside any workspace, but finite
+Id = Annotated[str, Meta(pattern=r"^[a-z0-9_-]{1,64}$")]
+Seq = Annotated[int, Meta(ge=0)]
+TimeS = Annotated[float, Meta(ge=0.0, le=1e10)]
+DurationS = Annotated[float, Meta(ge=0.0, le=3600.0)]
+Coord = Annotated[float, Meta(ge=-MAX_COORD, le=MAX_COORD)]
+Unit = Annotated[float, Meta(ge=-1.0, le=1.0)]
+Vec3 = tuple[Coord, Coord, Coord]
+Quat = tuple[Unit, Unit, Unit, Unit]  # w, x, y, z
+Scale = Annotated[float, Meta(gt=0.0, le=10.0)]
+Grip = Annotated[float, Meta(ge=-10.0, le=10.0)]
+
+
+def _snake(name: str) -> str:
+    return "".join("_" + c.lower() if c.isupper() and i else c.lower() for i, c in enumerate(name))
+
+
+class Message(Struct, tag_field="type", tag=_snake, kw_only=True, frozen=True):
+    """Header of every message: who sent it, its sequence number and the sender's monotonic time.
+
+    Times are only ever compared on the clock that made them.
+    """
+
+    sender: Id
+    seq: Seq
+    t_s: TimeS
+
+    def __post_init__(self) -> None:
+        orientation = getattr(self, "orientation", None)
+        if orientation is not None and abs(math.fsum(c * c for c in orientation) - 1.0) > 1e-3:
+            raise ValueError(f"orientation must be a unit quaternion (w, x, y, z), got {orientation}")
+
+
+class LeaderSample(Message, kw_only=True):
+    """One input pose from a leader device, in the device's frame (px for the 2D task, m in 3D)."""
+
+    position: Vec3
+    orientation: Quat | None = None
+    grip: Grip = 0.0
+    clutch: bool = False  # True while the operator holds the clutch: the follower must not move
+    clicks: Seq = 0  # cumulative count, so a lost sample never loses a click
+
+
+class FollowerCommand(Message, kw_only=True):
+    """A streamed setpoint (CRTK ``servo_cp``: latest wins), produced by the gateway."""
+
+    position: Vec3
+    orientation: Quat | None = None
+    grip: Grip = 0.0
+    clicks: Seq = 0
+    engaged: bool  # the remote clutch: False while the leader's clutch is held
+    scale: Scale
+    leader: Id
+    leader_seq: Seq
+    leader_t_s: TimeS  # leader clock, echoed back so the leader can time its own round trip
+    gateway_t_s: TimeS  # gateway clock at the sample's arrival, echoed back for the gateway's RTT
+
+
+class TaskView(Struct, kw_only=True, frozen=True):
+    """What an operator sees of the task: the current and next target (as on the paper's screen)."""
+
+    trial: Seq
+    target_index: Seq
+    target: Vec3
+    next_target: Vec3 | None
+    target_radius: Annotated[float, Meta(gt=0.0, le=MAX_COORD)]
+    clicks: Seq  # clicks registered so far, over all trials
+    done: bool = False
+
+
+class FollowerState(Message, kw_only=True):
+    """What the follower measured after its last cycle; the leader receives it delayed as feedback."""
+
+    position: Vec3
+    orientation: Quat | None = None
+    grip: Grip = 0.0
+    holding: bool  # True while the watchdog holds the follower (no fresh command)
+    engaged: bool
+    scale: Scale
+    commands_applied: Seq
+    rejected: Seq
+    command_seq: Seq | None = None  # echo of the last applied command
+    leader_seq: Seq | None = None
+    leader_t_s: TimeS | None = None
+    gateway_t_s: TimeS | None = None
+    applied_t_s: TimeS | None = None  # follower clock when that command was applied
+    task: TaskView | None = None
+    flags: tuple[str, ...] = ()
+
+
+class GatewayStatus(Message, kw_only=True):
+    """The gateway's diagnostics, published at about 10 Hz."""
+
+    rtt_s: DurationS | None  # filtered round trip, measured by echo on the gateway's clock
+    rtt_last_s: DurationS | None
+    nominal_rtt_s: DurationS  # configured mean forward + return delay
+    forward_delay_s: DurationS | None  # delay applied to the last released sample
+    return_delay_s: DurationS | None
+    scale: Scale
+    policy: str
+    engaged: bool
+    following: bool  # a leader and a follower are both heard from
+    forwarded: Seq
+    returned: Seq
+    dropped_forward: Seq
+    dropped_return: Seq
+    rejected: dict[str, Seq]
+
+
+TaskEventKind = Literal["trial_start", "click", "trial_end", "task_done"]
+
+
+class TaskEvent(Message, kw_only=True):
+    """A discrete task event from the follower: trial boundaries, clicks, and the trial's metrics."""
+
+    kind: TaskEventKind
+    trial: Seq
+    targets: tuple[Vec3, ...] = ()
+    position: Vec3 | None = None
+    metrics: dict[str, float] = {}
+
+
+M = TypeVar("M", bound=Message)
+ALL_MESSAGES: tuple[type[Message], ...] = (
+    LeaderSample,
+    FollowerCommand,
+    FollowerState,
+    GatewayStatus,
+    TaskEvent,
+)
+
+_encoder = msgspec.json.Encoder()
+_decoders: dict[type[Message], msgspec.json.Decoder] = {t: msgspec.json.Decoder(t) for t in ALL_MESSAGES}
+
+
+class MessageError(ValueError):
+    """A payload that is not a valid message of the expected type."""
+
+    def __init__(self, kind: str, detail: str) -> None:
+        super().__init__(f"{kind}: {detail}")
+        self.kind = kind  # short, stable reason, used to count and log rejections per kind
+
+
+def encode(message: Message) -> bytes:
+    return _encoder.encode(message)
+
+
+def decode(payload: bytes, message_type: type[M]) -> M:
+    """Decode and validate; raises ``MessageError`` (kind: malformed, schema, range or non_finite)."""
+    try:
+        return _decoders[message_type].decode(payload)
+    except msgspec.ValidationError as exc:
+        raise MessageError(_validation_kind(str(exc)), str(exc)) from None
+    except msgspec.DecodeError as exc:
+        raise MessageError("malformed", str(exc)) from None
+
+
+def _validation_kind(detail: str) -> str:
+    if "out of range" in detail:
+        return "range"
+    if "Expected `float`, got `null`" in detail:  # how the encoder writes NaN and infinities
+        return "non_finite"
+    return "schema"
+
+
+def json_schema(message_type: type[Message]) -> dict[str, Any]:
+    return msgspec.json.schema(message_type)

@@ -1,0 +1,141 @@
+"""The gateway process: a thin shell that feeds ``GatewayCore`` from the bus and wakes at due times.
+
+Subscriber callbacks only decode, queue and notify. One release thread sleeps on a condition until
+the earliest due message (or the next status tick) and publishes what is due; it is never polled.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from teleop_core import keys
+from teleop_core.bus import Bus, BusConfig
+from teleop_core.clock import Clock, monotonic
+from teleop_core.delay_line import DelayLine, DelayModel, FixedDelay
+from teleop_core.gateway_core import GatewayCore
+from teleop_core.messages import FollowerState, LeaderSample, MessageError, TaskEvent, decode
+from teleop_core.scaling import FixedScale, ScalePolicy
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class GatewayConfig:
+    bus: BusConfig = field(default_factory=BusConfig)
+    gateway_id: str = "gateway"
+    leader_id: str = "leader"
+    follower_id: str = "follower"
+    forward: DelayModel = field(default_factory=lambda: FixedDelay(0.0))
+    back: DelayModel = field(default_factory=lambda: FixedDelay(0.0))
+    loss: float = 0.0
+    policy: ScalePolicy = field(default_factory=lambda: FixedScale(1.0))
+    status_hz: float = 10.0
+    seed: int | None = None
+
+    def __post_init__(self) -> None:
+        for value, what in (
+            (self.gateway_id, "gateway id"),
+            (self.leader_id, "leader id"),
+            (self.follower_id, "follower id"),
+        ):
+            keys.check_segment(value, what)
+        if not 0.0 <= self.loss < 1.0:
+            raise ValueError(f"loss must be in [0, 1), got {self.loss}")
+        if not 0.1 <= self.status_hz <= 1000:
+            raise ValueError(f"status_hz must be in [0.1, 1000], got {self.status_hz}")
+
+
+def run_gateway(config: GatewayConfig, bus: Bus, stop: threading.Event, clock: Clock = monotonic) -> None:
+    session = config.bus.session
+    rng = np.random.default_rng(config.seed)
+    start_s = clock()
+    core = GatewayCore(
+        sender=config.gateway_id,
+        forward=DelayLine(config.forward, loss=config.loss, origin_s=start_s, rng=rng),
+        back=DelayLine(config.back, loss=config.loss, origin_s=start_s, rng=rng),
+        policy=config.policy,
+        now_s=start_s,
+    )
+    wake = threading.Condition()
+    sleeping_until = [math.inf]  # the release thread's wake-up time: notify only if a message is due sooner
+
+    def arrived(due_s: float | None) -> None:
+        if due_s is not None and due_s < sleeping_until[0]:
+            wake.notify()
+
+    def on_sample(key: str, payload: bytes) -> None:
+        try:
+            sample = decode(payload, LeaderSample)
+        except MessageError as exc:
+            with wake:
+                core.rejects.reject("leader_sample", exc.kind, str(exc))
+            return
+        with wake:
+            arrived(core.on_sample(sample, clock()))
+
+    def on_state(key: str, payload: bytes) -> None:
+        try:
+            state = decode(payload, FollowerState)
+        except MessageError as exc:
+            with wake:
+                core.rejects.reject("follower_state", exc.kind, str(exc))
+            return
+        with wake:
+            arrived(core.on_state(state, payload, clock()))
+
+    def on_event(key: str, payload: bytes) -> None:
+        try:
+            event = decode(payload, TaskEvent)
+        except MessageError as exc:
+            with wake:
+                core.rejects.reject("task_event", exc.kind, str(exc))
+            return
+        with wake:
+            core.on_task_event(event, clock())
+
+    commands = bus.publisher(keys.follower_command(session, config.follower_id))
+    feedback = bus.publisher(keys.leader_feedback(session, config.leader_id))
+    status = bus.publisher(keys.gateway_status(session))
+    bus.subscribe(keys.leader_sample(session, config.leader_id), on_sample)
+    bus.subscribe(keys.follower_state(session, config.follower_id), on_state)
+    bus.subscribe(keys.task_events(session), on_event)
+    bus.declare_alive("gateway", config.gateway_id)
+    log.info(
+        "gateway %s: %s -> %s, forward %s, return %s, loss %.3f, policy %s",
+        config.gateway_id,
+        config.leader_id,
+        config.follower_id,
+        config.forward,
+        config.back,
+        config.loss,
+        config.policy,
+    )
+
+    status_period_s = 1.0 / config.status_hz
+    next_status_s = start_s + status_period_s
+    while not stop.is_set():
+        with wake:
+            now_s = clock()
+            due_s = core.next_due_s()
+            wake_s = min(next_status_s, due_s if due_s is not None else math.inf)
+            if wake_s > now_s:
+                sleeping_until[0] = wake_s
+                wake.wait(min(wake_s - now_s, 0.5))  # bounded, so a stop request is seen promptly
+                sleeping_until[0] = -math.inf  # awake: arrivals need not notify
+                continue
+            out_commands, out_feedback = core.release(now_s)
+            out_status = None
+            if now_s >= next_status_s:
+                out_status = core.status(now_s)
+                next_status_s = max(next_status_s + status_period_s, now_s)
+        for command in out_commands:
+            commands.put(command)
+        for payload in out_feedback:
+            feedback.put_bytes(payload)
+        if out_status is not None:
+            status.put(out_status)

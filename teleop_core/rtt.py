@@ -1,0 +1,35 @@
+"""Round-trip time from echoes, always on one clock.
+
+A stamp taken on this process's clock goes out with a message, comes back echoed in the reply, and
+the difference with this clock's ``now`` is one round trip. Two machines' clocks are never
+subtracted.
+"""
+
+from __future__ import annotations
+
+import math
+
+
+class RttFilter:
+    """Exponentially weighted mean of round-trip samples; ``time_constant_s`` sets the smoothing."""
+
+    def __init__(self, *, time_constant_s: float = 0.5) -> None:
+        if not time_constant_s > 0:
+            raise ValueError(f"time_constant_s must be > 0, got {time_constant_s}")
+        self.time_constant_s = time_constant_s
+        self.last_s: float | None = None
+        self.filtered_s: float | None = None
+        self._last_update_s: float | None = None
+
+    def add(self, *, sent_s: float, now_s: float) -> float:
+        rtt_s = now_s - sent_s
+        if not (math.isfinite(rtt_s) and rtt_s >= 0):
+            raise ValueError(f"an echo must come back after it left: sent {sent_s}, now {now_s}")
+        self.last_s = rtt_s
+        if self.filtered_s is None or self._last_update_s is None:
+            self.filtered_s = rtt_s
+        else:
+            alpha = 1.0 - math.exp(-(now_s - self._last_update_s) / self.time_constant_s)
+            self.filtered_s += alpha * (rtt_s - self.filtered_s)
+        self._last_update_s = now_s
+        return rtt_s

@@ -1,0 +1,137 @@
+"""The modeling subcommands, run through their own parser exactly as teleop_core.cli.main runs them."""
+
+import argparse
+import json
+import re
+import sys
+from pathlib import Path
+
+import pytest
+from modeling_synthetic import synthetic_trials
+
+from modeling.trials import write_trials
+from teleop_core.cli import UserError, _config_parent, analysis
+
+
+def run(argv: list[str], capsys) -> tuple[int, str, str]:
+    parser = argparse.ArgumentParser(prog="telescale")
+    analysis.register(parser.add_subparsers(dest="command", required=True), _config_parent())
+    args = parser.parse_args(argv)
+    try:
+        code = args.handler(args)
+    except UserError as exc:  # what teleop_core.cli.main does with it
+        print(f"telescale {args.command}: error: {exc}", file=sys.stderr)
+        code = 2
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.fixture(scope="module")
+def trials(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("cli") / "trials.csv"
+    write_trials(synthetic_trials(4).to_dict("records"), path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def model_file(trials: Path) -> Path:
+    out = trials.parent / "u0.model.json"
+    parser = argparse.ArgumentParser()
+    analysis.register(parser.add_subparsers(dest="command"), _config_parent())
+    args = parser.parse_args(["fit", str(trials), "--user", "u0", "--metric", "wp", "--out", str(out)])
+    assert args.handler(args) == 0
+    return out
+
+
+def test_fit_predict_optimal(model_file: Path, capsys):
+    code, out, _ = run(["predict", str(model_file), "--latency", "0.3", "--scale", "0.4", "--json"], capsys)
+    result = json.loads(out)
+    assert code == 0 and result["dof"] > 2 and result["t_scale"] > 0 and result["mean"] == result["loc"]
+    code, out, _ = run(["optimal", str(model_file), "--latency", "0.5", "--json"], capsys)
+    result = json.loads(out)
+    assert code == 0 and result["clamped"] is False
+    assert sum(p["p_best"] for p in result["probabilities"]) == pytest.approx(1.0)
+    code, out, err = run(["optimal", str(model_file), "--latency", "2.0", "--clamp"], capsys)
+    assert code == 0 and "clamped to 0.75 s" in err and out.startswith("s*(0.75 s)")
+
+
+def test_anova_json_terms(trials: Path, capsys):
+    code, out, _ = run(["anova", str(trials), "--dv", "throughput", "--json"], capsys)
+    assert code == 0
+    assert [row["term"] for row in json.loads(out)] == ["latency", "scale", "latency:scale", "residual"]
+
+
+def _bad_table(tmp_path: Path, edit) -> Path:
+    frame = edit(synthetic_trials(3))
+    path = tmp_path / "bad.csv"
+    frame.to_csv(path, index=False)
+    return path
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (lambda f: f.drop(columns=["throughput"]), r"missing columns \['throughput'\]"),
+        (
+            lambda f: f.assign(scale=f["scale"].astype(object).where(f.index != 3, "abc")),
+            "'scale' has non-numeric",
+        ),
+        (lambda f: f.assign(throughput=f["throughput"].where(f.index != 5, float("inf"))), "non-finite"),
+        (
+            lambda f: f[(f["user"] != "u0") | (f.index % 24 < 5)],
+            r"user 'u0' \(5 points\): .*at least 7 points",
+        ),
+        (lambda f: f[(f["user"] != "u0") | (f["latency_s"] <= 0.25)], r"user 'u0' .*cannot identify"),
+        (lambda f: f.assign(user="zz"), "unknown user 'u0'"),
+    ],
+)
+def test_bad_tables_exit_2_with_one_line_and_no_output(tmp_path: Path, capsys, edit, message):
+    bad = _bad_table(tmp_path, edit)
+    out_file = tmp_path / "u0.model.json"
+    argv = ["fit", str(bad), "--user", "u0", "--metric", "throughput", "--prior", "noninformative"]
+    code, _, err = run([*argv, "--out", str(out_file)], capsys)
+    assert code == 2
+    assert len(err.strip().splitlines()) == 1
+    assert str(bad) in err
+    assert re.search(message, err)
+    assert not out_file.exists() and list(tmp_path.iterdir()) == [bad]
+
+
+def test_bad_model_and_latency_exit_2(model_file: Path, tmp_path: Path, capsys):
+    code, _, err = run(["predict", str(model_file), "--latency", "0.9", "--scale", "0.4"], capsys)
+    assert code == 2 and "outside the range user 'u0' was trained on (0–0.75 s)" in err
+    code, _, err = run(["optimal", str(model_file), "--latency", "nan"], capsys)
+    assert code == 2 and "finite" in err
+    broken = tmp_path / "broken.json"
+    broken.write_text('{"format": "telescale-scale-model", "version": 0}')
+    code, _, err = run(["optimal", str(broken), "--latency", "0.3"], capsys)
+    assert code == 2 and str(broken) in err and "version 0" in err
+
+
+def test_bad_arguments_exit_2(trials: Path, tmp_path: Path, capsys):
+    out_file = tmp_path / "m.json"
+    code, _, err = run(
+        ["fit", str(trials), "--user", "u0", "--metric", "wp", "--w", "2", "--out", str(out_file)], capsys
+    )
+    assert code == 2 and "--w must be in [0, 1]" in err and not out_file.exists()
+    code, _, err = run(["anova", str(trials), "--dv", "speed"], capsys)
+    assert code == 2 and "no column 'speed'" in err
+    code, _, err = run(
+        ["fit", str(tmp_path / "absent.csv"), "--user", "u0", "--metric", "wp", "--out", str(out_file)],
+        capsys,
+    )
+    assert code == 2 and "no such file" in err
+
+
+def test_louo_and_analyze(trials: Path, tmp_path: Path, capsys):
+    code, out, _ = run(["louo", str(trials), "--metric", "throughput", "--repeats", "3"], capsys)
+    lines = out.strip().splitlines()
+    assert code == 0 and lines[0].startswith("n_train,metric,mse_informative,mse_noninformative")
+    assert len(lines) == 1 + 22
+    out_dir = tmp_path / "results"
+    code, out, _ = run(["analyze", str(trials), "--out", str(out_dir), "--repeats", "2"], capsys)
+    assert code == 0
+    names = {p.name for p in out_dir.iterdir()}
+    assert {"anova_wp.csv", "ttests_total_error.csv", "louo_mse.png", "heatmap_u0.png", "ttests.png"} <= names
+    assert {"optimal_scale_vs_latency.png", "rm_anova_throughput.csv", "optimal_scales.csv"} <= names
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".results")]  # staging removed
