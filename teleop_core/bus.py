@@ -7,6 +7,7 @@ must be tiny: decode, store, notify.
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
 import threading
@@ -135,17 +136,16 @@ class Bus:
 @contextmanager
 def open_bus(config: BusConfig, *, stop: threading.Event | None = None) -> Iterator[Bus]:
     """Open a session; a client waits (retrying every 0.2 s) until its router is reachable."""
-    conf = zenoh_config(config)
-    while True:
+    for attempt in itertools.count():
         try:
-            session = zenoh.open(conf)
+            session = zenoh.open(zenoh_config(config))  # a Config is consumed by open: build a new one
             break
         except zenoh.ZError as exc:
             if config.mode != "client" or (stop is not None and stop.is_set()):
                 raise ConnectionError(f"cannot open a Zenoh {config.mode} session: {exc}") from None
-            log.info("waiting for a router at %s", ", ".join(config.connect))
+            if attempt == 0:
+                log.info("waiting for a router at %s", ", ".join(config.connect))
             time.sleep(0.2)
-            conf = zenoh_config(config)
     log.info(
         "zenoh %s session %s (session %r, connect %s, listen %s)",
         config.mode,

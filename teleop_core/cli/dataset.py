@@ -46,8 +46,12 @@ def register(
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     sub.add_argument("source", choices=_SOURCES, help="format of the data set")
-    sub.add_argument("folder", type=Path, metavar="FOLDER", help="the user's folder (motionscaling) or the study's")
-    sub.add_argument("--user", metavar="NAME", help="user name written in every row (motionscaling: required)")
+    sub.add_argument(
+        "folder", type=Path, metavar="FOLDER", help="the user's folder (motionscaling) or the study's"
+    )
+    sub.add_argument(
+        "--user", metavar="NAME", help="user name written in every row (motionscaling: required)"
+    )
     sub.add_argument("--out", required=True, type=Path, metavar="TRIALS.csv", help="trials table to write")
     sub.add_argument(
         "--simpson",
@@ -70,7 +74,9 @@ def _import(args: argparse.Namespace) -> int:
         if args.source == "motionscaling-tables":
             frame = load_published(args.folder)
             write_trials(frame.to_dict("records"), args.out)
-            logger.info("wrote %d published cells of %d users to %s", len(frame), frame["user"].nunique(), args.out)
+            logger.info(
+                "wrote %d published cells of %d users to %s", len(frame), frame["user"].nunique(), args.out
+            )
             return 0
         if args.user is None:
             raise UserError("motionscaling needs --user NAME")
