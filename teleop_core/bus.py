@@ -136,9 +136,10 @@ class Bus:
 @contextmanager
 def open_bus(config: BusConfig, *, stop: threading.Event | None = None) -> Iterator[Bus]:
     """Open a session; a client waits (retrying every 0.2 s) until its router is reachable."""
+    conf = zenoh_config(config)
     for attempt in itertools.count():
         try:
-            session = zenoh.open(zenoh_config(config))  # a Config is consumed by open: build a new one
+            session = zenoh.open(conf)
             break
         except zenoh.ZError as exc:
             if config.mode != "client" or (stop is not None and stop.is_set()):
