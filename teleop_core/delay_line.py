@@ -111,11 +111,19 @@ class TraceDelay:
             with path.open(newline="") as handle:
                 reader = csv.DictReader(handle)
                 if reader.fieldnames is None or not {"time_s", "delay_s"} <= set(reader.fieldnames):
-                    raise ValueError(f"{path}: need a header with columns time_s,delay_s")
-                rows = [(float(r["time_s"]), float(r["delay_s"])) for r in reader]
+                    raise ValueError("need a header with columns time_s,delay_s")
+                rows = []
+                for r in reader:
+                    try:
+                        rows.append((float(r["time_s"]), float(r["delay_s"])))
+                    except (TypeError, ValueError):
+                        raise ValueError(
+                            f"line {reader.line_num}: time_s and delay_s must be numbers, "
+                            f"got {r['time_s']!r}, {r['delay_s']!r}"
+                        ) from None
         except OSError as exc:
             raise ValueError(f"{path}: cannot read the delay trace ({exc.strerror})") from None
-        except (TypeError, ValueError) as exc:
+        except ValueError as exc:
             raise ValueError(f"{path}: {exc}") from None
         try:
             return cls(tuple(r[0] for r in rows), tuple(r[1] for r in rows))

@@ -52,6 +52,7 @@ class FollowerCore:
         self._seq = {"state": 0, "event": 0}
 
     def on_command(self, command: FollowerCommand, now_s: float) -> None:
+        self._check_watchdog(now_s)  # a stall with no tick in between must end in a re-base too
         target = np.asarray(command.position, dtype=float)
         if self.holding:
             self._offset = self._position - target
@@ -87,14 +88,7 @@ class FollowerCore:
 
     def tick(self, dt_s: float, now_s: float) -> FollowerState:
         """One control cycle: check the watchdog, step the backend, report its state."""
-        if not self.holding and now_s - self._last_command_s > self.watchdog_s:
-            self.holding = True
-            log.warning(
-                "%s holding: no command for %.0f ms (watchdog %.0f ms)",
-                self.sender,
-                (now_s - self._last_command_s) * 1e3,
-                self.watchdog_s * 1e3,
-            )
+        self._check_watchdog(now_s)
         self.backend.step(dt_s, now_s)
         state = self.backend.state()
         self._position = np.array(state.position, dtype=float)
@@ -121,6 +115,16 @@ class FollowerCore:
             task=state.task,
             flags=flags,
         )
+
+    def _check_watchdog(self, now_s: float) -> None:
+        if not self.holding and now_s - self._last_command_s > self.watchdog_s:
+            self.holding = True
+            log.warning(
+                "%s holding: no command for %.0f ms (watchdog %.0f ms)",
+                self.sender,
+                (now_s - self._last_command_s) * 1e3,
+                self.watchdog_s * 1e3,
+            )
 
     def take_events(self, now_s: float) -> list[TaskEvent]:
         events = []

@@ -8,6 +8,7 @@ way from a simulated clock.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 
 from teleop_core.delay_line import DelayLine
@@ -48,6 +49,7 @@ class GatewayCore:
         self._seq = {"command": 0, "status": 0}
         self._follower_known = False
         self._last_sample: LeaderSample | None = None
+        self._last_echo_s = -math.inf  # gateway_t_s of the newest echo the RTT has used
         self._last_heard_s = {"leader": -1e9, "follower": -1e9}
         self.forwarded = 0
         self.returned = 0
@@ -63,10 +65,12 @@ class GatewayCore:
     def on_state(self, state: FollowerState, payload: bytes, now_s: float) -> float | None:
         self._last_heard_s["follower"] = now_s
         if not self._follower_known:
-            # start following from where the follower is, so its first command does not move it
             self._follower_known = True
-            self.scaler.restart(state.position)
-            log.info("following %s from %s", state.sender, tuple(round(c, 4) for c in state.position))
+            if self.forwarded == 0:
+                # start following from where the follower is, so its first command does not move it;
+                # once commands went out, a restart would jump the follower, which re-bases on them
+                self.scaler.restart(state.position)
+                log.info("following %s from %s", state.sender, tuple(round(c, 4) for c in state.position))
         return self.back.push(Feedback(state, payload), now_s)
 
     def on_task_event(self, event: TaskEvent, now_s: float) -> None:
@@ -89,7 +93,10 @@ class GatewayCore:
         feedback = []
         for released in self.back.pop_due(now_s):
             state = released.item.state
-            if state.gateway_t_s is not None and state.gateway_t_s <= now_s:
+            # one RTT sample per command, from its first echo: the states after it repeat the same
+            # echo, and would add the command's age to the round trip
+            if state.gateway_t_s is not None and self._last_echo_s < state.gateway_t_s <= now_s:
+                self._last_echo_s = state.gateway_t_s
                 self.rtt.add(sent_s=state.gateway_t_s, now_s=now_s)
             self.last_return_delay_s = released.delay_s
             feedback.append(released.item.payload)

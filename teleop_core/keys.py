@@ -14,7 +14,7 @@ _SEGMENT = re.compile(r"^[a-z0-9_-]{1,64}$")
 
 
 def check_segment(value: str, what: str) -> str:
-    if not _SEGMENT.match(value):
+    if not _SEGMENT.fullmatch(value):  # match() would let "$" accept a trailing newline
         raise ValueError(f"{what} must be 1-64 characters of [a-z0-9_-], got {value!r}")
     return value
 

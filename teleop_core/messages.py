@@ -5,12 +5,14 @@ struct is tagged with its type name, so a message of the wrong type on a key fai
 its JSON Schema (``json_schema``) is what the recorder stores beside the channel.
 
 Non-finite numbers cannot pass: the encoder writes NaN as ``null`` and every float field is bounded,
-so ``null``, ``Infinity`` and ``1e999`` are all rejected by ``decode``.
+so ``null``, ``Infinity`` and ``1e999`` are all rejected by ``decode``. The one exception is a task
+event's metrics, which can be undefined (inf for a degenerate trial): there ``null`` decodes as None.
 """
 
 from __future__ import annotations
 
 import math
+import re
 from typing import Annotated, Any, Literal, TypeVar
 
 import msgspec
@@ -135,7 +137,7 @@ class TaskEvent(Message, kw_only=True):
     trial: Seq
     targets: tuple[Vec3, ...] = ()
     position: Vec3 | None = None
-    metrics: dict[str, float] = {}
+    metrics: dict[str, float | None] = {}  # None: undefined (a non-finite value goes out as null)
 
 
 M = TypeVar("M", bound=Message)
@@ -148,6 +150,7 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
 )
 
 _encoder = msgspec.json.Encoder()
+_BOUND = re.compile(r"Expected `\w+` [<>]=? ")  # msgspec's wording for a violated ge/gt/le/lt
 _decoders: dict[type[Message], msgspec.json.Decoder] = {t: msgspec.json.Decoder(t) for t in ALL_MESSAGES}
 
 
@@ -174,10 +177,12 @@ def decode(payload: bytes, message_type: type[M]) -> M:
 
 
 def _validation_kind(detail: str) -> str:
-    if "out of range" in detail:
-        return "range"
     if "Expected `float`, got `null`" in detail:  # how the encoder writes NaN and infinities
         return "non_finite"
+    if "Number out of range" in detail:  # msgspec's wording for 1e999: an infinity
+        return "non_finite"
+    if _BOUND.search(detail):  # beyond the field's bounds
+        return "range"
     return "schema"
 
 

@@ -28,6 +28,7 @@ class MotionScaler:
         self._command = np.array(start_position, dtype=float)
         self._anchor = self._command.copy()
         self._leader_anchor: np.ndarray | None = None  # None: re-anchor at the next engaged sample
+        self._last_leader = np.zeros(3)  # the last engaged leader sample
 
     @property
     def scale(self) -> float:
@@ -41,7 +42,10 @@ class MotionScaler:
         scale = check_scale(scale)
         if scale != self._scale:
             self._scale = scale
-            self._leader_anchor = None
+            if self._leader_anchor is not None:
+                # re-anchor at the last sample, so the motion up to the next one takes the new scale
+                self._anchor = self._command.copy()
+                self._leader_anchor = self._last_leader.copy()
 
     def restart(self, start_position: Sequence[float]) -> None:
         """Follow from ``start_position`` (e.g. the follower's measured position) from now on."""
@@ -58,6 +62,7 @@ class MotionScaler:
             self._leader_anchor = leader.copy()
             self._anchor = self._command.copy()
         self._command = self._anchor + self._scale * (leader - self._leader_anchor)
+        self._last_leader = leader.copy()
         return self._command.copy()
 
 

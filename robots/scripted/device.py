@@ -30,7 +30,7 @@ def read_trajectory(config: ScriptedConfig) -> dict[str, np.ndarray]:
     for name in ("t_s", "x", "y", "z", "clutch", "click"):
         try:
             out[name] = np.array([float(r[name]) if name in columns else 0.0 for r in rows])
-        except ValueError:
+        except (TypeError, ValueError):  # TypeError: a short row leaves the cell None
             raise ValueError(f"{path}: column {name} must be numeric") from None
         if not np.all(np.isfinite(out[name])):
             raise ValueError(f"{path}: column {name} has non-finite values")
@@ -57,7 +57,7 @@ class ScriptedDevice(LeaderDevice):
         self._start_s = now_s
 
     def sample(self, now_s: float) -> DeviceSample | None:
-        t = now_s - self._start_s
+        t = max(now_s - self._start_s, 0.0)  # before the start: the first row (row −1 is the last)
         duration = self._times[-1]
         laps = 0
         if t > duration:

@@ -1,0 +1,167 @@
+"""Motion scaling with clutch, and the fixed and schedule scale policies."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from teleop_core.scaling import FixedScale, MotionScaler, ScheduleScale, check_scale
+
+
+def _xy(cmd: np.ndarray) -> tuple[float, float, float]:
+    return tuple(float(c) for c in cmd)  # type: ignore[return-value]
+
+
+def test_command_is_anchor_plus_scaled_leader_motion() -> None:
+    scaler = MotionScaler(0.5, start_position=(100.0, 200.0, 0.0))
+    # the first engaged sample anchors: no motion yet, whatever the leader's absolute position
+    assert _xy(scaler.update((10.0, 20.0, 30.0), clutch=False)) == (100.0, 200.0, 0.0)
+    assert _xy(scaler.update((14.0, 12.0, 30.0), clutch=False)) == (102.0, 196.0, 0.0)
+    assert _xy(scaler.update((30.0, 20.0, 32.0), clutch=False)) == (110.0, 200.0, 1.0)
+    assert _xy(scaler.command) == (110.0, 200.0, 1.0)
+    assert scaler.scale == 0.5
+
+
+def test_command_property_is_a_copy() -> None:
+    scaler = MotionScaler(1.0)
+    scaler.command[0] = 99.0
+    assert scaler.command[0] == 0.0
+    out = scaler.update((1.0, 0.0, 0.0), clutch=False)
+    out[0] = 42.0
+    assert scaler.command[0] == 0.0
+
+
+def test_clutch_freezes_the_command_and_release_re_anchors_without_a_jump() -> None:
+    scaler = MotionScaler(2.0)
+    scaler.update((0.0, 0.0, 0.0), clutch=False)
+    scaler.update((1.0, 0.0, 0.0), clutch=False)
+    assert _xy(scaler.command) == (2.0, 0.0, 0.0)
+    # clutch held: the hand goes back to the start, the command stays
+    for x in (0.5, -3.0, -10.0):
+        assert _xy(scaler.update((x, 5.0, 0.0), clutch=True)) == (2.0, 0.0, 0.0)
+    # release far away from where the clutch was pressed: no jump, then relative motion again
+    assert _xy(scaler.update((-10.0, 5.0, 0.0), clutch=False)) == (2.0, 0.0, 0.0)
+    assert _xy(scaler.update((-9.0, 4.0, 0.0), clutch=False)) == (4.0, -2.0, 0.0)
+
+
+def test_scale_change_mid_motion_has_no_jump_and_applies_to_later_motion() -> None:
+    scaler = MotionScaler(1.0)
+    scaler.update((0.0, 0.0, 0.0), clutch=False)
+    scaler.update((10.0, 0.0, 0.0), clutch=False)
+    assert _xy(scaler.command) == (10.0, 0.0, 0.0)
+    scaler.set_scale(0.1)
+    assert scaler.scale == 0.1
+    assert _xy(scaler.command) == (10.0, 0.0, 0.0)  # a scale change alone never moves it
+    # the next 10 units of leader motion (including the step right after the change) count at 0.1
+    assert scaler.update((15.0, 0.0, 0.0), clutch=False)[0] == pytest.approx(10.5)
+    assert scaler.update((20.0, 0.0, 0.0), clutch=False)[0] == pytest.approx(11.0)
+
+
+def test_setting_the_same_scale_changes_nothing() -> None:
+    scaler = MotionScaler(0.4)
+    scaler.update((0.0, 0.0, 0.0), clutch=False)
+    scaler.update((5.0, 0.0, 0.0), clutch=False)
+    scaler.set_scale(0.4)
+    assert scaler.update((10.0, 0.0, 0.0), clutch=False)[0] == pytest.approx(4.0)
+
+
+def test_scale_change_while_clutched() -> None:
+    scaler = MotionScaler(1.0)
+    scaler.update((0.0, 0.0, 0.0), clutch=False)
+    scaler.update((3.0, 0.0, 0.0), clutch=False)
+    scaler.update((50.0, 0.0, 0.0), clutch=True)
+    scaler.set_scale(0.5)
+    assert scaler.update((60.0, 0.0, 0.0), clutch=False)[0] == 3.0
+    assert scaler.update((64.0, 0.0, 0.0), clutch=False)[0] == 5.0
+
+
+def test_restart_follows_from_a_new_position() -> None:
+    scaler = MotionScaler(0.5)
+    scaler.update((0.0, 0.0, 0.0), clutch=False)
+    scaler.update((4.0, 0.0, 0.0), clutch=False)
+    scaler.restart((1280.0, 540.0, 0.0))
+    assert _xy(scaler.command) == (1280.0, 540.0, 0.0)
+    assert _xy(scaler.update((100.0, 100.0, 0.0), clutch=False)) == (1280.0, 540.0, 0.0)
+    assert _xy(scaler.update((102.0, 96.0, 0.0), clutch=False)) == (1281.0, 538.0, 0.0)
+
+
+def test_restart_while_clutched_holds_at_the_new_position() -> None:
+    scaler = MotionScaler(1.0)
+    scaler.restart((7.0, 8.0, 9.0))
+    assert _xy(scaler.update((1.0, 1.0, 1.0), clutch=True)) == (7.0, 8.0, 9.0)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_random_paths_never_jump_and_integrate_engaged_scaled_increments(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    scales = (0.1, 0.15, 0.2, 0.4, 0.7, 1.0, 2.5)
+    s_max = max(scales)
+    scaler = MotionScaler(1.0, start_position=(5.0, -3.0, 1.0))
+    leader = rng.normal(size=3) * 100
+    expected = np.array([5.0, -3.0, 1.0])
+    previous_engaged = False
+    previous_leader = leader.copy()
+    previous_cmd = scaler.command
+    clutch = False
+    for _ in range(3000):
+        if rng.random() < 0.02:
+            scaler.set_scale(float(rng.choice(scales)))
+        if rng.random() < 0.03:
+            clutch = not clutch
+        leader = leader + rng.normal(size=3) * rng.choice((0.01, 1.0, 20.0))
+        cmd = scaler.update(leader, clutch=clutch)
+        step = np.linalg.norm(cmd - previous_cmd)
+        assert step <= s_max * np.linalg.norm(leader - previous_leader) + 1e-9
+        if clutch:
+            assert np.array_equal(cmd, previous_cmd)
+        if previous_engaged and not clutch:
+            expected = expected + scaler.scale * (leader - previous_leader)
+        assert np.max(np.abs(cmd - expected)) <= 1e-7, (cmd, expected)
+        previous_engaged, previous_leader, previous_cmd = not clutch, leader, cmd
+
+
+@pytest.mark.parametrize("bad", [0.0, -1.0, 10.01, math.nan, math.inf])
+def test_scale_must_be_in_range(bad: float) -> None:
+    with pytest.raises(ValueError, match=r"scale must be in \(0, 10\]"):
+        check_scale(bad)
+    with pytest.raises(ValueError, match="scale"):
+        MotionScaler(bad)
+    scaler = MotionScaler(1.0)
+    with pytest.raises(ValueError, match="scale"):
+        scaler.set_scale(bad)
+    assert scaler.scale == 1.0
+
+
+def test_check_scale_accepts_the_bounds_and_returns_a_float() -> None:
+    assert check_scale(10) == 10.0 and isinstance(check_scale(10), float)
+    assert check_scale(1e-6) == 1e-6
+
+
+# ---- policies ------------------------------------------------------------------------------------
+
+
+def test_fixed_scale_policy() -> None:
+    policy = FixedScale(0.4)
+    assert policy.name == "fixed"
+    for trial in (0, 1, 99):
+        assert policy.scale_for(trial=trial, rtt_s=0.3, now_s=5.0) == 0.4
+    assert policy.scale_for(trial=0, rtt_s=None, now_s=0.0) == 0.4
+    with pytest.raises(ValueError, match="scale"):
+        FixedScale(0.0)
+
+
+def test_schedule_scale_policy_one_per_trial_then_the_last() -> None:
+    policy = ScheduleScale((0.1, 0.7, 0.4))
+    assert policy.name == "schedule"
+    got = [policy.scale_for(trial=t, rtt_s=None, now_s=0.0) for t in range(6)]
+    assert got == [0.1, 0.7, 0.4, 0.4, 0.4, 0.4]
+
+
+@pytest.mark.parametrize(
+    ("scales", "match"), [((), "at least one"), ((0.5, 11.0), "scale"), ((-1.0,), "scale")]
+)
+def test_schedule_validation(scales: tuple[float, ...], match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        ScheduleScale(scales)
