@@ -22,7 +22,8 @@ T = TypeVar("T")
 JitterDistribution = Literal["uniform", "normal", "pareto"]
 
 # Pareto with shape 3 (finite variance), as in netem's heavy-tailed table, standardised to zero mean
-# and unit standard deviation so that ``jitter_s`` means the same thing for every distribution.
+# and unit standard deviation, so that ``jitter_s`` is the SD for normal and Pareto alike (uniform
+# keeps netem's meaning: the half-width).
 _PARETO_SHAPE = 3.0
 _PARETO_MEAN = _PARETO_SHAPE / (_PARETO_SHAPE - 1.0)
 _PARETO_SD = math.sqrt(_PARETO_SHAPE / ((_PARETO_SHAPE - 1.0) ** 2 * (_PARETO_SHAPE - 2.0)))
@@ -132,7 +133,12 @@ class TraceDelay:
 
     @property
     def nominal_s(self) -> float:
-        return float(np.mean(self.delays_s))
+        """The time-weighted mean delay; the last row counts for the median row spacing."""
+        if len(self.delays_s) == 1:
+            return self.delays_s[0]
+        spacing_s = np.diff(self._times)
+        weights = np.append(spacing_s, np.median(spacing_s))
+        return float(np.average(self.delays_s, weights=weights))
 
     def delay_at(self, elapsed_s: float) -> float:
         index = int(np.searchsorted(self._times, elapsed_s, side="right")) - 1

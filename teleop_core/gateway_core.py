@@ -19,6 +19,8 @@ from teleop_core.scaling import MotionScaler, ScalePolicy
 
 log = logging.getLogger(__name__)
 
+HEARD_WITHIN_S = 1.0  # status says "following" while both ends were heard from this recently
+
 
 @dataclass(frozen=True)
 class Feedback:
@@ -98,7 +100,7 @@ class GatewayCore:
             if state.gateway_t_s is not None and self._last_echo_s < state.gateway_t_s <= now_s:
                 self._last_echo_s = state.gateway_t_s
                 self.rtt.add(sent_s=state.gateway_t_s, now_s=now_s)
-            self.last_return_delay_s = released.delay_s
+            self.last_return_delay_s = now_s - released.pushed_s
             feedback.append(released.item.payload)
         self.forwarded += len(commands)
         self.returned += len(feedback)
@@ -141,7 +143,7 @@ class GatewayCore:
     def status(self, now_s: float) -> GatewayStatus:
         self.update_scale(now_s)
         self._seq["status"] += 1
-        heard = all(now_s - t < 1.0 for t in self._last_heard_s.values())
+        heard = all(now_s - t < HEARD_WITHIN_S for t in self._last_heard_s.values())
         return GatewayStatus(
             sender=self.sender,
             seq=self._seq["status"],

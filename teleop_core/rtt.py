@@ -29,7 +29,8 @@ class RttFilter:
         if self.filtered_s is None or self._last_update_s is None:
             self.filtered_s = rtt_s
         else:
-            alpha = 1.0 - math.exp(-(now_s - self._last_update_s) / self.time_constant_s)
+            elapsed_s = max(now_s - self._last_update_s, 0.0)
+            alpha = 1.0 - math.exp(-elapsed_s / self.time_constant_s)
             self.filtered_s += alpha * (rtt_s - self.filtered_s)
         self._last_update_s = now_s
         return rtt_s

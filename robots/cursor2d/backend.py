@@ -31,7 +31,9 @@ class Cursor2D(FollowerBackend):
         clicks = 0 if self._clicks_seen is None else max(setpoint.clicks - self._clicks_seen, 0)
         self._clicks_seen = setpoint.clicks
         self.task.record(now_s, self._position, engaged=setpoint.engaged, clicks=clicks, scale=setpoint.scale)
-        return Setpoint(self._position, None, 0.0, setpoint.clicks, setpoint.engaged, setpoint.scale)
+        return Setpoint(
+            position=self._position, clicks=setpoint.clicks, engaged=setpoint.engaged, scale=setpoint.scale
+        )
 
     def step(self, dt_s: float, now_s: float) -> None:
         return None  # the dot has no dynamics

@@ -34,6 +34,8 @@ def read_trajectory(config: ScriptedConfig) -> dict[str, np.ndarray]:
             raise ValueError(f"{path}: column {name} must be numeric") from None
         if not np.all(np.isfinite(out[name])):
             raise ValueError(f"{path}: column {name} has non-finite values")
+        if name in ("clutch", "click") and not np.all(np.isin(out[name], (0.0, 1.0))):
+            raise ValueError(f"{path}: column {name} must hold 0 or 1")
     if np.any(np.diff(out["t_s"]) <= 0):
         raise ValueError(f"{path}: t_s must increase strictly")
     return out
@@ -48,6 +50,7 @@ class ScriptedDevice(LeaderDevice):
         self.trajectory = read_trajectory(config)
         self._times = self.trajectory["t_s"] - self.trajectory["t_s"][0]
         self._start_s = 0.0
+        self._clicks_through_row = np.cumsum(self.trajectory["click"]).astype(int)
 
     @property
     def rate_hz(self) -> float:
@@ -66,6 +69,5 @@ class ScriptedDevice(LeaderDevice):
             laps, t = divmod(t, duration)
         row = int(np.searchsorted(self._times, t, side="right")) - 1
         position = tuple(float(np.interp(t, self._times, self.trajectory[axis])) for axis in ("x", "y", "z"))
-        clicks_per_lap = int(self.trajectory["click"].sum())
-        clicks = int(laps) * clicks_per_lap + int(self.trajectory["click"][: row + 1].sum())
+        clicks = int(laps) * int(self._clicks_through_row[-1]) + int(self._clicks_through_row[row])
         return DeviceSample(position=position, clutch=bool(self.trajectory["clutch"][row]), clicks=clicks)

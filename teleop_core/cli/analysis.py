@@ -68,7 +68,12 @@ def register(subparsers: Any, parent: argparse.ArgumentParser) -> dict[str, argp
     anova.add_argument("--json", action="store_true", help="print JSON")
     anova.set_defaults(handler=run_anova)
 
-    analyze = subparsers.add_parser("analyze", parents=[parent], help="all tables and figures into a folder")
+    analyze = subparsers.add_parser(
+        "analyze", parents=[parent], help="all tables and figures into a folder",
+        description="t-tests (raw and Holm p, d_z), two-way ANOVA, repeated-measures ANOVA, mixed "
+        "model (random intercept per user), optimal scales with their posterior uncertainty, and "
+        "leave-one-user-out MSE curves, as CSV files and PNG figures in one folder.",
+    )  # fmt: skip
     analyze.add_argument("trials", type=Path, help="trials table (CSV)")
     analyze.add_argument("--out", type=Path, required=True, help="output folder")
     analyze.add_argument("--w", type=float, default=0.5, help="weight of error in WP (default 0.5)")

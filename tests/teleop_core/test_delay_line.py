@@ -295,3 +295,9 @@ def test_trace_from_missing_file(tmp_path: Path) -> None:
 
 def test_released_delay_is_due_minus_pushed() -> None:
     assert Released("x", pushed_s=1.0, due_s=1.5).delay_s == 0.5
+
+
+def test_trace_nominal_delay_is_weighted_by_how_long_each_delay_holds() -> None:
+    # 0.1 s for 1 s, then 0.7 s for 9 s; the last row counts for the median spacing (5 s)
+    trace = TraceDelay((0.0, 1.0, 10.0), (0.1, 0.7, 0.4))
+    assert trace.nominal_s == pytest.approx((0.1 * 1 + 0.7 * 9 + 0.4 * 5) / 15)

@@ -326,7 +326,7 @@ def test_json_schema(message_type: type[Message]) -> None:
     assert set(properties) == {"type", *message_type.__struct_fields__}
     assert properties["type"] == {"enum": [json.loads(encode(EXAMPLES[message_type]))["type"]]}
     assert {"type", "sender", "seq", "t_s"} <= set(definition["required"])
-    assert properties["sender"]["pattern"] == "^[a-z0-9_-]{1,64}$"
+    assert properties["sender"]["pattern"] == r"^[a-z0-9_-]{1,64}(?!\n)$"
     assert properties["seq"]["minimum"] == 0
     assert definition.get("description")
 
@@ -348,3 +348,10 @@ def test_decoding_is_strict_about_extra_types_but_ignores_unknown_fields() -> No
     document["future_field"] = 1
     assert decode(json.dumps(document).encode(), LeaderSample) == EXAMPLES[LeaderSample]
     assert isinstance(msgspec.json.decode(SAMPLE), dict)
+
+
+def test_an_id_with_a_trailing_newline_is_rejected() -> None:
+    payload = encode(EXAMPLES[LeaderSample]).replace(b'"sender":"', b'"sender":"x\\n', 1)
+    with pytest.raises(MessageError) as info:
+        decode(payload, LeaderSample)
+    assert info.value.kind == "schema"
