@@ -29,7 +29,7 @@ SUBCOMMANDS = [
 
 
 def test_every_subcommand_has_help() -> None:
-    parser, registry = build_parser()
+    _, registry = build_parser()
     assert set(SUBCOMMANDS) <= set(registry)
     for name in SUBCOMMANDS:
         text = registry[name].format_help()
