@@ -2,8 +2,9 @@
 
     .venv/bin/python benchmarks/modeling.py [--shared ../shared]
 
-1. informative-prior fit (empirical Bayes + leave-one-user-out choice of the regulariser) over 10
-   users of 24 cells each (synthetic: random quadratic surfaces), budget 2 s;
+1. informative-prior fit (empirical Bayes, the regulariser chosen from 4 candidates by
+   leave-one-user-out predictive MSE, so 4 × (1 + 10) evidence maximisations) over 10 users of 24
+   cells each (synthetic: random quadratic surfaces), budget 2 s;
 2. one full leave-one-user-out MSE-vs-n curve for WP on the published data (7 users, 50 subsets per
    n), budget 60 s;
 3. s*(d) from a loaded model file, per call, budget 20 µs.

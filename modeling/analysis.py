@@ -18,8 +18,24 @@ import pandas as pd
 from modeling import figures
 from modeling.fitting import FitError, posterior_for, prepare
 from modeling.louo import louo_curve
-from modeling.optimal import WP, Candidates, WPNormalisation, best_scales, direction, weighted_performance
-from modeling.stats import ALTERNATIVES, StatsError, anova_repeated_measures, anova_two_way, paired_ttests
+from modeling.optimal import (
+    DEFAULT_SAMPLES,
+    DEFAULT_SEED,
+    WP,
+    Candidates,
+    WPNormalisation,
+    best_scales,
+    direction,
+    weighted_performance,
+)
+from modeling.stats import (
+    ALTERNATIVES,
+    StatsError,
+    anova_repeated_measures,
+    anova_two_way,
+    mixed_model,
+    paired_ttests,
+)
 
 STUDY_METRICS = ("throughput", "total_error", WP)
 
@@ -49,13 +65,14 @@ def analyze(
         steps = ["statistics", "optimal scales", *[f"louo {m}" for m in STUDY_METRICS], "figures"]
         tests: dict[str, pd.DataFrame] = {}
         curves: dict[str, pd.DataFrame] = {}
-        optimal = pd.DataFrame()
+        optimal = probabilities = pd.DataFrame()
         for step in progress(steps):
             if step == "statistics":
                 tests = _statistics(frame, staging)
             elif step == "optimal scales":
-                optimal = _optimal_scales(frame, w)
+                optimal, probabilities = _optimal_scales(frame, w)
                 optimal.to_csv(staging / "optimal_scales.csv", index=False)
+                probabilities.to_csv(staging / "optimal_scale_probabilities.csv", index=False)
             elif step.startswith("louo"):
                 metric = step.split()[1]
                 curves[metric], per_user = louo_curve(frame, metric, w=w, n_repeats=n_repeats)
@@ -64,7 +81,7 @@ def analyze(
             else:
                 for user in users:
                     figures.user_heatmaps(frame, user, staging / f"heatmap_{user}.png")
-                figures.optimal_vs_latency(optimal, staging / "optimal_scale_vs_latency.png")
+                figures.optimal_vs_latency(optimal, probabilities, staging / "optimal_scale_vs_latency.png")
                 figures.ttest_grid(tests, staging / "ttests.png")
                 figures.mse_curve(curves, staging / "louo_mse.png")
         out_dir.mkdir(exist_ok=True)
@@ -86,6 +103,16 @@ def _statistics(frame: pd.DataFrame, out: Path) -> dict[str, pd.DataFrame]:
         tests[metric] = paired_ttests(frame, metric, alternative=ALTERNATIVES[metric])
         tests[metric].to_csv(out / f"ttests_{metric}.csv", index=False)
         anova_two_way(frame, metric).to_csv(out / f"anova_{metric}.csv", index=False)
+        mixed = mixed_model(frame, metric)
+        mixed.to_frame().to_csv(out / f"mixed_{metric}.csv", index=False)
+        notes.append(
+            f"{metric}: mixed model (random intercept per user, REML) on all {len(mixed.users)} users"
+            + (f" incl. incomplete {', '.join(mixed.incomplete_users)}" if mixed.incomplete_users else "")
+            + f"; user variance {mixed.user_variance:.4g}, residual {mixed.residual_variance:.4g}, "
+            f"ICC {mixed.icc:.2f}"
+            + ("" if mixed.converged else "; WARNING: did not converge")
+            + "".join(f"; statsmodels: {message}" for message in mixed.warnings)
+        )
         try:
             table, used = anova_repeated_measures(frame, metric)
         except StatsError as exc:
@@ -97,20 +124,42 @@ def _statistics(frame: pd.DataFrame, out: Path) -> dict[str, pd.DataFrame]:
     return tests
 
 
-def _optimal_scales(frame: pd.DataFrame, w: float) -> pd.DataFrame:
-    """Per user and tested latency: s* of the WP model (informative prior) and of the best tested cell."""
+def _optimal_scales(frame: pd.DataFrame, w: float) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """s* of the WP model (informative prior) per user and tested latency, with its uncertainty.
+
+    Returns (one row per user and latency: s* of the posterior-mean surface, P(that scale is best),
+    the 5–95 % posterior interval of s* on the user's grid, and the best tested cell; one row per
+    user, latency and candidate scale: P(scale is best | data) from posterior draws of β).
+    """
     data = prepare(frame, WP, w=w)
-    rows = []
+    sign = direction(WP)
+    rows, probabilities = [], []
     for user in data.users:
         posterior, _ = posterior_for(data, user, prior="informative")
         own = data.frames[user]
         candidates = Candidates.grid(own["scale"].unique())
+        grid = np.asarray(candidates.scales)
         latencies = np.sort(own["latency_s"].unique())
-        model_best = best_scales(posterior.m, data.scaler, direction(WP), candidates, latencies)[0]
+        model_best = best_scales(posterior.m, data.scaler, sign, candidates, latencies)[0]
+        beta, _ = posterior.sample(DEFAULT_SAMPLES, np.random.default_rng(DEFAULT_SEED))
+        draws = best_scales(beta, data.scaler, sign, candidates, latencies)  # (samples, latencies)
         cells = own.assign(value=data.values[user]).groupby(["latency_s", "scale"])["value"].mean()
-        for latency_s, s_model in zip(latencies, model_best, strict=True):
-            row = cells.loc[latency_s]
+        for j, (latency_s, s_model) in enumerate(zip(latencies, model_best, strict=True)):
+            p_best = (draws[:, j, None] == grid).mean(axis=0)
+            lo, hi = np.quantile(draws[:, j], [0.05, 0.95], method="inverted_cdf")
             rows.append(
-                {"user": user, "latency_s": latency_s, "s_star_model": s_model, "s_star_data": row.idxmax()}
+                {
+                    "user": user,
+                    "latency_s": latency_s,
+                    "s_star_model": s_model,
+                    "p_best_model": float(p_best[np.searchsorted(grid, s_model)]),
+                    "s_star_q05": float(lo),
+                    "s_star_q95": float(hi),
+                    "s_star_data": cells.loc[latency_s].idxmax(),
+                }
             )
-    return pd.DataFrame(rows)
+            probabilities += [
+                {"user": user, "latency_s": latency_s, "scale": float(s), "p_best": float(p)}
+                for s, p in zip(grid, p_best, strict=True)
+            ]
+    return pd.DataFrame(rows), pd.DataFrame(probabilities)

@@ -20,6 +20,7 @@ import scipy.special
 import scipy.stats
 
 N_FEATURES = 6
+_RANK_TOL = 1e-8
 FEATURE_NAMES: tuple[str, ...] = ("1", "s", "d", "s^2", "s*d", "d^2")
 
 
@@ -201,6 +202,26 @@ def log_evidence(prior: NIG, Phi: np.ndarray, y: np.ndarray) -> float:
         + 0.5 * logdet_prec
         - len(y) / 2.0 * math.log(math.pi)
     )
+
+
+def batch_posterior_means(
+    precision: np.ndarray, m: np.ndarray, Phi: np.ndarray, y: np.ndarray, train: np.ndarray
+) -> np.ndarray:
+    """Posterior means m* (R, 6) after observing the rows of (Phi, y) selected by each of R masks.
+
+    m* = (V⁻¹ + ΦₜᵀΦₜ)⁻¹ (V⁻¹m + Φₜᵀyₜ) depends on the prior only through (m, V⁻¹), so a, b are not
+    needed. All R 6×6 systems are solved as one batch; rows whose V⁻¹ + ΦₜᵀΦₜ is numerically
+    singular (the noninformative prior on a rank-deficient subset) are NaN.
+    """
+    weights = np.asarray(train, dtype=float)
+    prec_post = precision + np.einsum("rn,ni,nj->rij", weights, Phi, Phi)
+    rhs = precision @ m + (weights * y) @ Phi
+    eig = np.linalg.eigvalsh(prec_post)
+    singular = eig[:, 0] <= _RANK_TOL * eig[:, -1]
+    prec_post[singular] = np.eye(N_FEATURES)  # placeholder so the batch solve runs; result masked below
+    beta = np.linalg.solve(prec_post, rhs[:, :, None])[:, :, 0]
+    beta[singular] = np.nan
+    return beta
 
 
 def _check_design(Phi: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

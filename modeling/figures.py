@@ -44,17 +44,45 @@ def user_heatmaps(frame: pd.DataFrame, user: str, path: Path) -> None:
     plt.close(fig)
 
 
-def optimal_vs_latency(optimal: pd.DataFrame, path: Path) -> None:
-    """Mean ± SD over users of s*(d): the model's and the best tested cell's."""
-    fig, ax = plt.subplots(figsize=(5, 4), constrained_layout=True)
+def optimal_vs_latency(optimal: pd.DataFrame, probabilities: pd.DataFrame, path: Path) -> None:
+    """s*(d) across users (mean ± SD) and within each user (posterior), side by side.
+
+    Left: mean ± SD over users of the model's s* and of the best tested cell; behind them, each user's
+    5–95 % posterior interval of s* (thin bars, dot at s*). Right: P(scale is best | data), averaged
+    over users, per latency and candidate scale.
+    """
+    fig, (ax, ax_p) = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
+    users = sorted(optimal["user"].unique())
+    latencies = np.sort(optimal["latency_s"].unique())
+    step = np.min(np.diff(latencies)) if len(latencies) > 1 else 1.0
+    offsets = np.linspace(-0.25, 0.25, len(users)) * step
+    for offset, user in zip(offsets, users, strict=True):
+        own = optimal[optimal["user"] == user].sort_values("latency_s")
+        x = own["latency_s"] + offset
+        below = own["s_star_model"] - own["s_star_q05"]
+        above = own["s_star_q95"] - own["s_star_model"]
+        ax.errorbar(x, own["s_star_model"], yerr=[below, above], fmt=".", color="0.65", lw=1, ms=4, zorder=1)
+    ax.plot([], [], ".", color="0.65", label="each user: s* and 90 % posterior interval")
     for column, label, marker in (
-        ("s_star_model", "model (BPR, informative)", "o"),
-        ("s_star_data", "best cell", "s"),
+        ("s_star_model", "model (BPR, informative): mean ± SD", "o"),
+        ("s_star_data", "best cell: mean ± SD", "s"),
     ):
         stats = optimal.groupby("latency_s")[column].agg(["mean", "std"])
-        ax.errorbar(stats.index, stats["mean"], yerr=stats["std"], marker=marker, capsize=4, label=label)
-    ax.set(xlabel="latency (s)", ylabel="optimal scale (WP)", title="Optimal scale vs latency (mean ± SD)")
-    ax.legend()
+        ax.errorbar(
+            stats.index, stats["mean"], yerr=stats["std"], marker=marker, capsize=4, label=label, zorder=2
+        )
+    ax.set(xlabel="latency (s)", ylabel="optimal scale (WP)", title="Optimal scale vs latency")
+    ax.legend(fontsize=7)
+    grid = probabilities.groupby(["scale", "latency_s"])["p_best"].sum().unstack("latency_s")
+    grid = grid / optimal.groupby("latency_s")["user"].nunique()  # mean over the users at each latency
+    image = ax_p.imshow(grid.to_numpy(), cmap="Blues", vmin=0, vmax=1, aspect="auto", origin="lower")
+    for (i, j), p in np.ndenumerate(grid.to_numpy()):
+        if np.isfinite(p):
+            ax_p.text(j, i, f"{p:.2f}", ha="center", va="center", fontsize=7, color="w" if p > 0.5 else "k")
+    ax_p.set_xticks(range(grid.shape[1]), [f"{d:g}" for d in grid.columns])
+    ax_p.set_yticks(range(grid.shape[0]), [f"{s:g}" for s in grid.index])
+    ax_p.set(xlabel="latency (s)", ylabel="scale", title="P(scale is best | data), mean over users")
+    fig.colorbar(image, ax=ax_p, shrink=0.8)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 

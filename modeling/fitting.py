@@ -94,6 +94,8 @@ def posterior_for(
             "kind": "informative",
             "users": others,
             "regulariser": fitted.regulariser,
+            "regulariser_chosen_by": "leave-one-user-out predictive MSE",
+            "held_out_mse": {str(k): v for k, v in fitted.held_out_mse.items()},
             "held_out_nll": {str(k): v for k, v in fitted.held_out_nll.items()},
             "m": fitted.prior.m.tolist(),
             "V": fitted.prior.V.tolist(),

@@ -14,13 +14,17 @@ from collections.abc import Callable, Iterable, Sequence
 import numpy as np
 import pandas as pd
 
-from modeling.bpr import N_FEATURES
+from modeling.bpr import N_FEATURES, batch_posterior_means
 from modeling.fitting import prepare
-from modeling.priors import DEFAULT_REGULARISERS, MIN_NONINFORMATIVE_POINTS, fit_informative_prior
+from modeling.priors import (
+    DEFAULT_REGULARISERS,
+    MIN_NONINFORMATIVE_POINTS,
+    fit_informative_prior,
+    random_train_masks,
+)
 
 MAX_TRAIN_POINTS = 22
 DEFAULT_REPEATS = 50
-_RANK_TOL = 1e-8
 
 
 def louo_curve(
@@ -46,12 +50,15 @@ def louo_curve(
         prior = fit_informative_prior(data.datasets(others), regularisers=regularisers).prior
         Phi, y = data.features[user], data.values[user]
         for n_train in range(1, min(MAX_TRAIN_POINTS, len(y) - 1) + 1):
-            train = _random_masks(len(y), n_train, n_repeats, rng)
-            mse_inf = _test_mse(Phi, y, train, _solve(Phi, y, train, prior.precision, prior.m))
+            train = random_train_masks(len(y), n_train, n_repeats, rng)
+            informed = batch_posterior_means(prior.precision, prior.m, Phi, y, train)
+            mse_inf = _test_mse(Phi, y, train, informed)
             mse_non = np.full(n_repeats, np.nan)
             if n_train >= MIN_NONINFORMATIVE_POINTS:
-                zero = np.zeros((N_FEATURES, N_FEATURES))
-                mse_non = _test_mse(Phi, y, train, _solve(Phi, y, train, zero, np.zeros(N_FEATURES)))
+                flat = batch_posterior_means(
+                    np.zeros((N_FEATURES, N_FEATURES)), np.zeros(N_FEATURES), Phi, y, train
+                )
+                mse_non = _test_mse(Phi, y, train, flat)
             defined = np.isfinite(mse_non)
             detail.append(
                 {
@@ -71,28 +78,6 @@ def louo_curve(
     )
     summary.insert(0, "metric", metric)
     return summary.reset_index(), per_user
-
-
-def _random_masks(n_points: int, n_train: int, n_repeats: int, rng: np.random.Generator) -> np.ndarray:
-    order = np.argsort(rng.random((n_repeats, n_points)), axis=1)
-    masks = np.zeros((n_repeats, n_points), dtype=bool)
-    np.put_along_axis(masks, order[:, :n_train], True, axis=1)
-    return masks
-
-
-def _solve(
-    Phi: np.ndarray, y: np.ndarray, train: np.ndarray, precision: np.ndarray, m: np.ndarray
-) -> np.ndarray:
-    """Posterior means (R, 6) for R training masks; NaN rows where V⁻¹ + ΦᵀΦ is singular."""
-    weights = train.astype(float)
-    prec_post = precision + np.einsum("rn,ni,nj->rij", weights, Phi, Phi)
-    rhs = precision @ m + (weights * y) @ Phi
-    eig = np.linalg.eigvalsh(prec_post)
-    singular = eig[:, 0] <= _RANK_TOL * eig[:, -1]
-    prec_post[singular] = np.eye(N_FEATURES)  # placeholder so the batch solve runs; result masked below
-    beta = np.linalg.solve(prec_post, rhs[:, :, None])[:, :, 0]
-    beta[singular] = np.nan
-    return beta
 
 
 def _test_mse(Phi: np.ndarray, y: np.ndarray, train: np.ndarray, beta: np.ndarray) -> np.ndarray:

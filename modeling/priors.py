@@ -8,9 +8,14 @@ Informative: type-II maximum likelihood of (m, V, a, b) over other users' datase
 log evidence, with V = LLᵀ (log-Cholesky: log of L's diagonal is free, so V stays positive definite)
 and log a, log b free. With fewer users than the 27 free parameters the evidence is maximised by a
 singular V, so the objective carries an inverse-Wishart-like penalty λ·(tr V⁻¹ + log|V|), finite only
-for positive definite V and smallest at V = I (V is σ²-relative, so unit-free); λ is chosen by
-leave-one-user-out held-out log evidence, which is the sum of one-step-ahead predictive log densities
-and so scores the prior at every training-set size from 0 to N − 1.
+for positive definite V and smallest at V = I (V is σ²-relative, so unit-free).
+
+λ is chosen by leave-one-user-out predictive error, the quantity of the paper's "MSE vs number of
+training points" figure: for each candidate λ and each user u, the prior is fitted on the other
+users; u's posterior mean after n of u's points (random subsets, n = 1 … N_u − 2) predicts u's
+remaining points; the score is the mean squared error averaged over subsets, n and users. The subsets
+are the same for every λ (common random numbers), so differences between λ are not sampling noise
+of the subsets. The held-out log evidence of every λ is kept beside it as a diagnostic.
 """
 
 from __future__ import annotations
@@ -23,16 +28,22 @@ import numpy as np
 import scipy.optimize
 import scipy.special
 
-from modeling.bpr import N_FEATURES, NIG, ImproperPosteriorError
+from modeling.bpr import N_FEATURES, NIG, ImproperPosteriorError, batch_posterior_means
 
 Dataset = tuple[np.ndarray, np.ndarray]
-DEFAULT_REGULARISERS: tuple[float, ...] = (1.0, 0.1, 0.01, 0.001)
+DEFAULT_REGULARISERS: tuple[float, ...] = (10.0, 1.0, 0.1, 0.01)  # V → I at the top, V free at the bottom
+SELECTION_SUBSETS = 20  # random training subsets per n and held-out user when choosing λ
+SELECTION_SEED = 0
 MIN_NONINFORMATIVE_POINTS = N_FEATURES + 1
 
 _TRIL = np.tril_indices(N_FEATURES)
 _DIAG_IN_TRIL = np.flatnonzero(_TRIL[0] == _TRIL[1])
 _N_THETA = N_FEATURES + 2 + len(_TRIL[0])
 _LOG_BOUND = 12.0  # e^±12 spans every plausible a, b and Cholesky pivot of standardised data
+# leave-one-out folds only score λ: a looser stop (relative change of the objective) saves ~30 % of
+# their evaluations and moves their MSE by ~1e-4 relative, far below the differences between λ
+_FOLD_FTOL = 1e-6
+_MIN_SCORED_POINTS = 3
 
 
 def noninformative() -> NIG:
@@ -54,48 +65,96 @@ def noninformative_posterior(Phi: np.ndarray, y: np.ndarray) -> NIG:
 
 @dataclass(frozen=True)
 class InformativePrior:
-    """The fitted prior, the chosen regulariser and the held-out score of every candidate."""
+    """The fitted prior, the chosen regulariser and the leave-one-user-out scores of every candidate."""
 
     prior: NIG
     regulariser: float
-    held_out_nll: dict[float, float]  # mean over left-out users of −log p(y_user | prior fit without them)
+    held_out_mse: dict[float, float]  # the criterion: mean LOUO predictive MSE, in units of y²
+    held_out_nll: dict[float, float]  # diagnostic: mean over left-out users of −log p(y_user)
 
 
 def fit_informative_prior(
     datasets: Sequence[Dataset],
     *,
     regularisers: Sequence[float] = DEFAULT_REGULARISERS,
+    n_subsets: int = SELECTION_SUBSETS,
+    seed: int = SELECTION_SEED,
 ) -> InformativePrior:
-    """Empirical-Bayes prior from other users' (Phi, y) datasets; λ chosen by leave-one-user-out."""
+    """Empirical-Bayes prior from other users' (Phi, y) datasets; λ chosen by LOUO predictive MSE.
+
+    Every dataset enters the evidence; those with ≥ 3 points (1 to train, 2 to test) are also held
+    out in turn to score λ. ``n_subsets`` random training subsets per size n and held-out user are
+    drawn once from ``seed``.
+    """
     if len(datasets) < 2:
         raise ValueError(
             f"an informative prior needs datasets of at least 2 other users, got {len(datasets)}"
         )
     if not regularisers or min(regularisers) <= 0:
         raise ValueError(f"regularisers must be a non-empty list of values > 0, got {list(regularisers)}")
+    if n_subsets < 1:
+        raise ValueError(f"n_subsets must be ≥ 1, got {n_subsets}")
+    scored = [i for i, (_, y) in enumerate(datasets) if len(y) >= _MIN_SCORED_POINTS]
+    if not scored:
+        raise ValueError(
+            f"choosing the regulariser needs at least one user with ≥ {_MIN_SCORED_POINTS} points "
+            f"(1 to train, 2 to test); the datasets have {[len(y) for _, y in datasets]}"
+        )
     # work in standardised y: the optimum is equivariant (m and a carry the units, V is unit-free)
     pooled = np.concatenate([y for _, y in datasets])
     centre, spread = float(pooled.mean()), float(pooled.std()) or 1.0
-    stats = _SufficientStats.of([(Phi, (y - centre) / spread) for Phi, y in datasets])
+    standardised = [(Phi, (y - centre) / spread) for Phi, y in datasets]
+    stats = _SufficientStats.of(standardised)
+    rng = np.random.default_rng(seed)
+    masks = {i: _selection_masks(len(standardised[i][1]), n_subsets, rng) for i in scored}
     theta = _initial_theta(stats)
-    held_out: dict[float, float] = {}
+    held_out_mse: dict[float, float] = {}
+    held_out_nll: dict[float, float] = {}
     fitted: dict[float, np.ndarray] = {}
     # strongest regulariser first: each fit warm-starts the next, weaker one
     for lam in sorted(regularisers, reverse=True):
         theta = fitted[lam] = _maximise(theta, stats, lam)
-        scores = []
-        for left_out in range(stats.n_users):
+        mse, nll = [], []
+        for left_out in scored:
+            Phi, y = standardised[left_out]
             keep = np.arange(stats.n_users) != left_out
-            fold = _maximise(theta, stats.subset(keep), lam)
-            scores.append(-_log_evidences(fold, stats.subset(~keep))[0])
-        # back to original units: log p(y) = log p(y') − N log(spread)
-        held_out[lam] = float(np.mean(scores) + np.mean(stats.n) * math.log(spread))
-    best = min(held_out, key=held_out.__getitem__)
+            fold = _maximise(theta, stats.subset(keep), lam, ftol=_FOLD_FTOL)
+            nll.append(-_log_evidences(fold, stats.subset(~keep))[0])
+            mse.append(_predictive_mse(fold, Phi, y, masks[left_out]))
+        # back to original units: MSE scales with spread², log p(y) = log p(y') − N log(spread)
+        held_out_mse[lam] = float(np.mean(mse)) * spread**2
+        held_out_nll[lam] = float(np.mean(nll) + np.mean(stats.n[scored]) * math.log(spread))
+    best = min(held_out_mse, key=held_out_mse.__getitem__)
     m, a, b, chol = _unpack(fitted[best])
     m = m * spread
     m[0] += centre  # feature 0 is the constant
     prior = NIG.from_covariance(m, chol @ chol.T, a * spread**2, b)
-    return InformativePrior(prior, best, dict(sorted(held_out.items())))
+    return InformativePrior(
+        prior, best, dict(sorted(held_out_mse.items())), dict(sorted(held_out_nll.items()))
+    )
+
+
+def random_train_masks(n_points: int, n_train: int, n_subsets: int, rng: np.random.Generator) -> np.ndarray:
+    """(n_subsets, n_points) boolean masks, each selecting n_train points uniformly at random."""
+    order = np.argsort(rng.random((n_subsets, n_points)), axis=1)
+    masks = np.zeros((n_subsets, n_points), dtype=bool)
+    np.put_along_axis(masks, order[:, :n_train], True, axis=1)
+    return masks
+
+
+def _selection_masks(n_points: int, n_subsets: int, rng: np.random.Generator) -> np.ndarray:
+    """Training masks for n = 1 … n_points − 2, n_subsets each, stacked: ((n_points − 2)·n_subsets, N)."""
+    return np.concatenate([random_train_masks(n_points, n, n_subsets, rng) for n in range(1, n_points - 1)])
+
+
+def _predictive_mse(theta: np.ndarray, Phi: np.ndarray, y: np.ndarray, train: np.ndarray) -> float:
+    """Mean over training subsets (hence over n) of the posterior-mean MSE on the untrained points."""
+    m, _, _, chol = _unpack(theta)
+    chol_inv = np.linalg.inv(chol)
+    beta = batch_posterior_means(chol_inv.T @ chol_inv, m, Phi, y, train)
+    test = ~train
+    residual = (y - beta @ Phi.T) * test
+    return float(np.mean(np.sum(residual**2, axis=1) / np.sum(test, axis=1)))
 
 
 @dataclass(frozen=True)
@@ -152,13 +211,21 @@ def _log_evidences(theta: np.ndarray, stats: _SufficientStats) -> np.ndarray:
     return _evidence_terms(theta, stats, 0.0, gradient=False)[0]
 
 
-def _maximise(theta0: np.ndarray, stats: _SufficientStats, lam: float) -> np.ndarray:
+def _maximise(
+    theta0: np.ndarray, stats: _SufficientStats, lam: float, *, ftol: float | None = None
+) -> np.ndarray:
     bounds = [(None, None)] * N_FEATURES + [(-_LOG_BOUND, _LOG_BOUND)] * 2
     bounds += [
         (-_LOG_BOUND, _LOG_BOUND) if i in _DIAG_IN_TRIL else (None, None) for i in range(len(_TRIL[0]))
     ]
     result = scipy.optimize.minimize(
-        _negative_objective, theta0, args=(stats, lam), jac=True, method="L-BFGS-B", bounds=bounds
+        _negative_objective,
+        theta0,
+        args=(stats, lam),
+        jac=True,
+        method="L-BFGS-B",
+        bounds=bounds,
+        options={} if ftol is None else {"ftol": ftol},
     )
     return result.x
 
@@ -224,10 +291,12 @@ def _evidence_terms(
 __all__ = [
     "DEFAULT_REGULARISERS",
     "MIN_NONINFORMATIVE_POINTS",
+    "SELECTION_SUBSETS",
     "Dataset",
     "ImproperPosteriorError",
     "InformativePrior",
     "fit_informative_prior",
     "noninformative",
     "noninformative_posterior",
+    "random_train_masks",
 ]

@@ -6,6 +6,8 @@ import re
 import sys
 from pathlib import Path
 
+import numpy as np
+import pandas as pd
 import pytest
 from modeling_synthetic import synthetic_trials
 
@@ -134,4 +136,16 @@ def test_louo_and_analyze(trials: Path, tmp_path: Path, capsys):
     names = {p.name for p in out_dir.iterdir()}
     assert {"anova_wp.csv", "ttests_total_error.csv", "louo_mse.png", "heatmap_u0.png", "ttests.png"} <= names
     assert {"optimal_scale_vs_latency.png", "rm_anova_throughput.csv", "optimal_scales.csv"} <= names
+    assert {"mixed_wp.csv", "mixed_throughput.csv", "optimal_scale_probabilities.csv"} <= names
+    mixed = pd.read_csv(out_dir / "mixed_wp.csv")
+    assert list(mixed["kind"].unique()) == ["wald", "fixed", "variance"]
+    assert (
+        "mixed model (random intercept per user, REML) on all 4 users" in (out_dir / "notes.txt").read_text()
+    )
+    optimal = pd.read_csv(out_dir / "optimal_scales.csv")
+    assert (optimal["s_star_q05"] <= optimal["s_star_model"]).all()
+    assert (optimal["s_star_model"] <= optimal["s_star_q95"]).all()
+    assert optimal["p_best_model"].between(0, 1).all()
+    p_best = pd.read_csv(out_dir / "optimal_scale_probabilities.csv")
+    np.testing.assert_allclose(p_best.groupby(["user", "latency_s"])["p_best"].sum(), 1.0)
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".results")]  # staging removed

@@ -66,8 +66,39 @@ def test_informative_prior_recovers_the_population():
     assert prior.a / (prior.b - 2) == pytest.approx(0.1**2, rel=0.3)
     assert np.all(np.linalg.eigvalsh(prior.V) > 0)
     assert fitted.regulariser in priors.DEFAULT_REGULARISERS
-    assert set(fitted.held_out_nll) == set(priors.DEFAULT_REGULARISERS)
-    assert fitted.held_out_nll[fitted.regulariser] == min(fitted.held_out_nll.values())
+    assert set(fitted.held_out_mse) == set(fitted.held_out_nll) == set(priors.DEFAULT_REGULARISERS)
+    assert fitted.held_out_mse[fitted.regulariser] == min(fitted.held_out_mse.values())
+
+
+def test_regulariser_score_is_the_leave_one_user_out_predictive_mse():
+    """Recompute the criterion independently: refit on the others, NIG.update per subset, test MSE."""
+    datasets = _users(4, spread=0.3, noise=0.2, seed=5)
+    lam, n_subsets = 0.1, 3
+    fitted = fit_informative_prior(datasets, regularisers=(lam,), n_subsets=n_subsets, seed=7)
+    rng = np.random.default_rng(7)
+    masks = [priors._selection_masks(len(y), n_subsets, rng) for _, y in datasets]
+    per_user = []
+    for u, (Phi, y) in enumerate(datasets):
+        assert masks[u].shape == ((len(y) - 2) * n_subsets, len(y))
+        assert sorted(set(masks[u].sum(axis=1))) == list(range(1, len(y) - 1))
+        prior = fit_informative_prior(datasets[:u] + datasets[u + 1 :], regularisers=(lam,)).prior
+        errors = []
+        for train in masks[u]:
+            post = prior.update(Phi[train], y[train])
+            errors.append(np.mean((y[~train] - Phi[~train] @ post.m) ** 2))
+        per_user.append(np.mean(errors))
+    assert fitted.held_out_mse[lam] == pytest.approx(np.mean(per_user), rel=2e-3)
+
+
+def test_regulariser_follows_how_much_users_differ():
+    """Users far apart (relative to noise) get a loose prior, near-identical users a tight one."""
+    apart = fit_informative_prior(_users(5, spread=0.3, noise=0.2, seed=8), n_subsets=3)
+    alike = fit_informative_prior(_users(5, spread=0.02, noise=0.2, seed=8), n_subsets=3)
+    assert apart.regulariser == max(priors.DEFAULT_REGULARISERS)
+    assert alike.regulariser == min(priors.DEFAULT_REGULARISERS)
+    # V is σ²-relative: compare the prior covariance of β itself, σ²V with E[σ²] = a/(b − 2)
+    cov = lambda p: np.trace(p.V) * p.a / (p.b - 2)  # noqa: E731
+    assert cov(apart.prior) > 5 * cov(alike.prior)
 
 
 def test_informative_prior_is_equivariant_in_the_units_of_y():
@@ -97,3 +128,13 @@ def test_informative_prior_needs_two_users_and_positive_regularisers():
         fit_informative_prior(_users(1, spread=0.2, noise=0.1))
     with pytest.raises(ValueError, match="> 0"):
         fit_informative_prior(_users(3, spread=0.2, noise=0.1), regularisers=(0.0,))
+    with pytest.raises(ValueError, match=r"one user with ≥ 3 points .* have \[2, 1\]"):
+        fit_informative_prior([(PHI[:2], np.ones(2)), (PHI[:1], np.ones(1))])
+
+
+def test_users_too_small_to_hold_out_still_inform_the_prior():
+    big = _users(3, spread=0.2, noise=0.1, seed=9)
+    fitted = fit_informative_prior([(PHI[:2], np.array([2.0, 2.1])), *big], n_subsets=2)
+    without = fit_informative_prior(big, n_subsets=2)
+    assert fitted.prior.m[0] != pytest.approx(without.prior.m[0], rel=1e-6)
+    assert set(fitted.held_out_mse) == set(priors.DEFAULT_REGULARISERS)

@@ -7,7 +7,15 @@ import scipy.stats
 from modeling_synthetic import synthetic_trials
 from statsmodels.stats.multitest import multipletests
 
-from modeling.stats import StatsError, anova_repeated_measures, anova_two_way, holm, paired_ttests
+from modeling.stats import (
+    MIXED_FORMULA,
+    StatsError,
+    anova_repeated_measures,
+    anova_two_way,
+    holm,
+    mixed_model,
+    paired_ttests,
+)
 
 
 def test_holm_matches_statsmodels():
@@ -77,3 +85,63 @@ def test_repeated_measures_uses_complete_users_only():
     assert users == ["u0", "u1", "u2", "u3"]
     assert list(table["term"]) == ["latency", "scale", "latency:scale"]
     assert table.set_index("term").loc["latency", "den_df"] == 3 * 3
+
+
+def _random_intercept_trials(
+    n_users: int, *, user_sd: float, noise_sd: float, drop: float, seed: int
+) -> tuple[pd.DataFrame, dict[tuple[float, float], float]]:
+    """y = cell effect + user intercept + noise; a fraction `drop` of the trials removed at random."""
+    rng = np.random.default_rng(seed)
+    truth = {
+        (d, s): 2.0 - 1.5 * d + 0.8 * s - 2.0 * d * s for d in (0.0, 0.25, 0.5, 0.75) for s in (0.1, 0.4, 1.0)
+    }
+    rows = []
+    for u in range(n_users):
+        intercept = rng.normal(0.0, user_sd)
+        for (d, s), mean in truth.items():
+            rows.append(
+                {"user": f"u{u}", "latency_s": d, "scale": s, "y": mean + intercept + rng.normal(0, noise_sd)}
+            )
+    frame = pd.DataFrame(rows)
+    return frame[rng.random(len(frame)) >= drop].reset_index(drop=True), truth
+
+
+def test_mixed_model_recovers_a_known_user_variance_with_incomplete_users():
+    frame, truth = _random_intercept_trials(40, user_sd=0.8, noise_sd=0.4, drop=0.1, seed=2)
+    fit = mixed_model(frame, "y")
+    assert fit.converged and len(fit.users) == 40 and len(fit.incomplete_users) > 10
+    assert fit.user_variance == pytest.approx(0.8**2, rel=0.35)
+    assert fit.residual_variance == pytest.approx(0.4**2, rel=0.15)
+    assert fit.icc == pytest.approx(0.64 / 0.8, abs=0.1)
+    cells = fit.cell_means.set_index(["latency_s", "scale"])["mean"]
+    expected = pd.Series(truth).reindex(cells.index)
+    np.testing.assert_allclose(cells, expected, atol=0.35)  # ± user-mean noise 0.8/√40 plus cell noise
+    assert list(fit.terms["term"]) == ["latency", "scale", "latency:scale"]
+    assert list(fit.terms["df"]) == [3, 2, 6]
+    table = fit.to_frame()
+    assert set(table["kind"]) == {"wald", "fixed", "variance"}
+    assert table.set_index("term").loc["user", "estimate"] == fit.user_variance
+
+
+def test_mixed_model_equals_ols_on_a_balanced_design():
+    """With every user in every cell once, the GLS fixed effects of a random-intercept model are OLS."""
+    import statsmodels.formula.api as smf
+
+    frame, _ = _random_intercept_trials(8, user_sd=0.5, noise_sd=0.3, drop=0.0, seed=3)
+    fit = mixed_model(frame, "y")
+    data = frame.rename(columns={"latency_s": "latency"})
+    ols = smf.ols(MIXED_FORMULA, data=data).fit()
+    np.testing.assert_allclose(fit.fixed["estimate"], ols.params.to_numpy(), rtol=1e-6, atol=1e-9)
+    assert fit.incomplete_users == ()
+    cells = fit.cell_means
+    np.testing.assert_allclose(cells["mean"], cells["raw_mean"], atol=1e-9)
+
+
+def test_mixed_model_needs_three_users_and_every_cell():
+    frame, _ = _random_intercept_trials(2, user_sd=0.5, noise_sd=0.3, drop=0.0, seed=4)
+    with pytest.raises(StatsError, match="at least 3 users"):
+        mixed_model(frame, "y")
+    frame, _ = _random_intercept_trials(4, user_sd=0.5, noise_sd=0.3, drop=0.0, seed=4)
+    hole = frame[~((frame["latency_s"] == 0.5) & (frame["scale"] == 0.4))]
+    with pytest.raises(StatsError, match="1 of 12 cells have no data"):
+        mixed_model(hole, "y")
