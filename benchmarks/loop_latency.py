@@ -47,6 +47,7 @@ p99 ≤ 0.5 ms, nothing lost, leader + gateway + follower ≤ 0.5 core.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import math
@@ -179,7 +180,9 @@ def run_one(config: RunConfig, trajectory: Path, interrupted: threading.Event) -
         if missing:
             raise RuntimeError(f"not alive after 30 s: {sorted(missing)}")
         deadline_s = time.monotonic() + 10.0 + config.rtt_delay_s
-        while not any(b'"leader_seq":' in p and b'"leader_seq":null' not in p for p in received["state"][-5:]):
+        while not any(
+            b'"leader_seq":' in p and b'"leader_seq":null' not in p for p in received["state"][-5:]
+        ):
             check(deadline_s, "the first applied command")
             time.sleep(0.05)
         time.sleep(WARMUP_S)
@@ -218,17 +221,13 @@ def run_one(config: RunConfig, trajectory: Path, interrupted: threading.Event) -
 def _decode_all(payloads: list[bytes], message_type: type) -> list:
     out = []
     for payload in payloads:
-        try:
+        with contextlib.suppress(MessageError):  # nothing here sends malformed messages
             out.append(decode(payload, message_type))
-        except MessageError:
-            pass
     return out
 
 
 def analyse(received: dict[str, list[bytes]], *, t0: float, t1: float, forward_s: float) -> dict:
-    commands = [
-        c for c in _decode_all(received["command"], FollowerCommand) if t0 <= c.leader_t_s < t1
-    ]
+    commands = [c for c in _decode_all(received["command"], FollowerCommand) if t0 <= c.leader_t_s < t1]
     states = _decode_all(received["state"], FollowerState)
     statuses = _decode_all(received["status"], GatewayStatus)
     if len(commands) < 2:
@@ -311,20 +310,28 @@ def _fmt(value: float | None, spec: str = "7.3f") -> str:
 
 def format_table(runs: list[dict]) -> str:
     lines = []
-    head = f"{'':34s}" + "".join(f"{'D = ' + format(r['rtt_delay_s'] * 1e3, 'g') + ' ms RTT':>22s}" for r in runs)
+    head = f"{'':34s}" + "".join(
+        f"{'D = ' + format(r['rtt_delay_s'] * 1e3, 'g') + ' ms RTT':>22s}" for r in runs
+    )
     lines.append(head)
 
     def row(label: str, cells: list[str]) -> None:
         lines.append(f"{label:34s}" + "".join(f"{c:>22s}" for c in cells))
 
-    for key, label in (("overhead_ms", "overhead beyond D/2, ms"), ("delay_error_ms", "applied-delay error, ms")):
+    for key, label in (
+        ("overhead_ms", "overhead beyond D/2, ms"),
+        ("delay_error_ms", "applied-delay error, ms"),
+    ):
         for stat in ("p50", "p99", "max"):
             row(f"{label} {stat}", [_fmt(r[key][stat]) for r in runs])
     row("echo coverage", [f"{r['coverage']:.1%}" for r in runs])
     for hop in ("leader_to_gateway", "gateway_hold", "release_to_applied"):
         row(
             f"hop {hop} p50/p99, ms",
-            [f"{_fmt(r['hops_ms'][hop]['p50'], '.3f')}/{_fmt(r['hops_ms'][hop]['p99'], '.3f')}" for r in runs],
+            [
+                f"{_fmt(r['hops_ms'][hop]['p50'], '.3f')}/{_fmt(r['hops_ms'][hop]['p99'], '.3f')}"
+                for r in runs
+            ],
         )
     row("samples sent", [str(r["samples"]["sent"]) for r in runs])
     row("leader rate, Hz", [f"{r['leader_rate_hz']:.1f}" for r in runs])
@@ -408,10 +415,15 @@ def _delays(text: str) -> list[float]:
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--duration-s", type=float, default=30.0, help="measurement window per delay (default 30)")
+    parser.add_argument(
+        "--duration-s", type=float, default=30.0, help="measurement window per delay (default 30)"
+    )
     parser.add_argument("--rate-hz", type=float, default=1000.0, help="leader sample rate (default 1000)")
     parser.add_argument(
-        "--delays", type=_delays, default=[0.0, 0.25], help="round-trip delays, s, comma-separated (default 0,0.25)"
+        "--delays",
+        type=_delays,
+        default=[0.0, 0.25],
+        help="round-trip delays, s, comma-separated (default 0,0.25)",
     )
     parser.add_argument(
         "--follower-rate-hz", type=float, default=1000.0, help="follower cycle and state rate (default 1000)"

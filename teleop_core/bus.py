@@ -107,7 +107,10 @@ class Bus:
         def on_sample(sample: zenoh.Sample) -> None:
             handler(str(sample.key_expr), sample.payload.to_bytes())
 
-        self._handles.append(self.session.declare_subscriber(key, on_sample))
+        # indirect=False: run on the Zenoh thread that received the sample, not handed on to a
+        # separate Python thread (one thread wake-up less per message); hence handlers must be tiny.
+        callback = zenoh.handlers.Callback(on_sample, indirect=False)
+        self._handles.append(self.session.declare_subscriber(key, callback))
 
     def declare_alive(self, role: str, process_id: str) -> None:
         self._handles.append(
