@@ -49,6 +49,7 @@ class TaskOccurrence:
 class FollowerBackend(ABC):
     name: ClassVar[str]
     config_class: ClassVar[type]
+    control_rate_hz: ClassVar[float] = 1000.0  # how often ``step`` must run; the runner's default
 
     def __init__(self, config: Any) -> None:
         self.config = config

@@ -26,6 +26,16 @@ from teleop_core.messages import Message, encode
 log = logging.getLogger(__name__)
 
 Mode = Literal["peer", "client", "router"]
+# control: samples and commands, every one matters (clicks, recordings, metrics): never dropped, a
+#   congested link delays them instead (BLOCK), sent at once (express) at the top priority.
+# telemetry: states, feedback, status: latest wins, so under congestion old ones are dropped.
+# event: task events: rare, never dropped, batching is fine.
+Stream = Literal["control", "telemetry", "event"]
+_DELIVERY: dict[str, tuple[bool, zenoh.Priority, zenoh.CongestionControl]] = {
+    "control": (True, zenoh.Priority.REAL_TIME, zenoh.CongestionControl.BLOCK),
+    "telemetry": (True, zenoh.Priority.INTERACTIVE_HIGH, zenoh.CongestionControl.DROP),
+    "event": (False, zenoh.Priority.DATA, zenoh.CongestionControl.BLOCK),
+}
 # Peers retry quickly so that a role started before its peers connects within a second of them
 # appearing (Zenoh's default back-off grows to 4 s).
 _RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}
@@ -87,16 +97,11 @@ class Bus:
         self.config = config
         self._handles: list[object] = []  # dropping a Zenoh handle undeclares it: keep them all
 
-    def publisher(self, key: str, *, reliable: bool = False) -> Publisher:
-        """``reliable`` blocks instead of dropping under congestion: for events that must not be lost.
-
-        Streams (samples, commands, states) are latest-wins and use DROP with express delivery.
-        """
+    def publisher(self, key: str, stream: Stream) -> Publisher:
+        """A publisher with the delivery its stream needs (see ``Stream``)."""
+        express, priority, congestion = _DELIVERY[stream]
         publisher = self.session.declare_publisher(
-            key,
-            express=not reliable,
-            priority=zenoh.Priority.REAL_TIME if not reliable else zenoh.Priority.DATA,
-            congestion_control=zenoh.CongestionControl.BLOCK if reliable else zenoh.CongestionControl.DROP,
+            key, express=express, priority=priority, congestion_control=congestion
         )
         self._handles.append(publisher)
         return Publisher(publisher)

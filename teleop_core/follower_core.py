@@ -86,10 +86,13 @@ class FollowerCore:
         self._last_command_s = self._applied_s = now_s
         self.commands_applied += 1
 
-    def tick(self, dt_s: float, now_s: float) -> FollowerState:
-        """One control cycle: check the watchdog, step the backend, report its state."""
+    def tick(self, dt_s: float, now_s: float) -> None:
+        """One control cycle: check the watchdog and step the backend."""
         self._check_watchdog(now_s)
         self.backend.step(dt_s, now_s)
+
+    def state(self, now_s: float) -> FollowerState:
+        """The follower's state now, with the echo of the last command it applied."""
         state = self.backend.state()
         self._position = np.array(state.position, dtype=float)
         self._seq["state"] += 1

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from teleop_core.delay_line import DelayLine
 from teleop_core.messages import FollowerCommand, FollowerState, GatewayStatus, LeaderSample, TaskEvent
 from teleop_core.rejects import RejectCounter
-from teleop_core.rtt import RttFilter
+from teleop_core.rtt import RttFilter, echo_hold_s
 from teleop_core.scaling import MotionScaler, ScalePolicy
 
 log = logging.getLogger(__name__)
@@ -99,7 +99,7 @@ class GatewayCore:
             # echo, and would add the command's age to the round trip
             if state.gateway_t_s is not None and self._last_echo_s < state.gateway_t_s <= now_s:
                 self._last_echo_s = state.gateway_t_s
-                self.rtt.add(sent_s=state.gateway_t_s, now_s=now_s)
+                self.rtt.add(sent_s=state.gateway_t_s, now_s=now_s, held_s=echo_hold_s(state))
             self.last_return_delay_s = now_s - released.pushed_s
             feedback.append(released.item.payload)
         self.forwarded += len(commands)

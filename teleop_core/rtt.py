@@ -9,6 +9,19 @@ from __future__ import annotations
 
 import math
 
+from teleop_core.messages import FollowerState
+
+
+def echo_hold_s(state: FollowerState) -> float:
+    """How long the follower held a command's echo before its state carried it back.
+
+    The follower publishes its state at its own rate, so an echo waits up to one state period;
+    that wait is the follower's, not the link's, and is left out of the round trip.
+    """
+    if state.applied_t_s is None:
+        return 0.0
+    return max(state.t_s - state.applied_t_s, 0.0)
+
 
 class RttFilter:
     """Exponentially weighted mean of round-trip samples; ``time_constant_s`` sets the smoothing."""
@@ -21,8 +34,10 @@ class RttFilter:
         self.filtered_s: float | None = None
         self._last_update_s: float | None = None
 
-    def add(self, *, sent_s: float, now_s: float) -> float:
-        rtt_s = now_s - sent_s
+    def add(self, *, sent_s: float, now_s: float, held_s: float = 0.0) -> float:
+        """One echo: ``sent_s`` stamped here, back at ``now_s``; ``held_s`` is how long the echo
+        waited at the far end for a message to ride on (a duration on its clock, so it subtracts)."""
+        rtt_s = now_s - sent_s - held_s
         if not (math.isfinite(rtt_s) and rtt_s >= 0):
             raise ValueError(f"an echo must come back after it left: sent {sent_s}, now {now_s}")
         self.last_s = rtt_s

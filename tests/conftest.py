@@ -150,7 +150,7 @@ class Probe:
         return stream
 
     def publish_raw(self, key: str, payloads: list[bytes]) -> None:
-        publisher = self.bus.publisher(key, reliable=True)  # BLOCK: none of them may be dropped
+        publisher = self.bus.publisher(key, "event")  # BLOCK: none of them may be dropped
         for payload in payloads:
             publisher.put_bytes(payload)
 

@@ -10,6 +10,7 @@ from robots.cursor2d.task import FittsTask
 class Cursor2D(FollowerBackend):
     name = "cursor2d"
     config_class = Cursor2DConfig
+    control_rate_hz = 100.0  # no dynamics: the cycle only checks the watchdog and reports
 
     def __init__(self, config: Cursor2DConfig) -> None:
         super().__init__(config)

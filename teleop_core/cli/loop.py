@@ -185,7 +185,14 @@ def register(
     p.add_argument(
         "--id", dest="follower_id", default="follower", help="follower id in the keys (default: follower)"
     )
-    p.add_argument("--rate-hz", type=float, default=1000.0, help="control and state rate (default: 1000)")
+    p.add_argument(
+        "--rate-hz",
+        type=float,
+        help="control rate: backend steps, watchdog (default: the backend's, cursor2d 100)",
+    )
+    p.add_argument(
+        "--state-rate-hz", type=float, default=100.0, help="rate of the published state (default: 100)"
+    )
     p.add_argument(
         "--watchdog-ms",
         type=float,
@@ -336,6 +343,7 @@ def _follower(args: argparse.Namespace) -> int:
             backend=args.backend,
             options=plugins.parse_options(args.options),
             rate_hz=args.rate_hz,
+            state_rate_hz=args.state_rate_hz,
             watchdog_s=args.watchdog_ms / 1e3,
             max_speed=args.max_speed,
             exit_when_done=args.exit_when_done,

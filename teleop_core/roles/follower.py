@@ -1,8 +1,11 @@
 """The follower process: runs a backend at a fixed rate and applies commands the moment they arrive.
 
-The loop waits on an event until the next cycle's deadline; a command arriving in between wakes it
-and is applied at once (latest wins), so the follower adds no cycle quantisation to the command
-path. Each cycle steps the backend and publishes its state and task events.
+A command is handed to the backend in the subscriber callback, the moment it arrives: a backend's
+``apply`` only validates and stores the setpoint (its ``step`` does the work), and handing the
+command to the loop thread instead would cost a thread wake-up, about 0.1 ms here, on every
+command. The loop sleeps to absolute deadlines; each cycle checks the watchdog and steps the
+backend, and the state goes out at its own, lower rate (``state_rate_hz``), as the dVRK publishes
+at 100 Hz while its control loop runs at 1 kHz.
 """
 
 from __future__ import annotations
@@ -28,15 +31,18 @@ class FollowerConfig:
     follower_id: str = "follower"
     backend: str = "cursor2d"
     options: dict[str, Any] = field(default_factory=dict)
-    rate_hz: float = 1000.0
+    rate_hz: float | None = None  # None: the backend's own control rate
+    state_rate_hz: float = 100.0
     watchdog_s: float = 0.1
     max_speed: float | None = None
     exit_when_done: bool = False
 
     def __post_init__(self) -> None:
         keys.check_segment(self.follower_id, "follower id")
-        if not 1 <= self.rate_hz <= 5000:
+        if self.rate_hz is not None and not 1 <= self.rate_hz <= 5000:
             raise ValueError(f"rate_hz must be in [1, 5000], got {self.rate_hz}")
+        if not 1 <= self.state_rate_hz <= 5000:
+            raise ValueError(f"state_rate_hz must be in [1, 5000], got {self.state_rate_hz}")
         if not 0.001 <= self.watchdog_s <= 60:
             raise ValueError(f"watchdog must be in [1 ms, 60 s], got {self.watchdog_s} s")
 
@@ -56,9 +62,7 @@ def run_follower(
         max_speed=config.max_speed,
         now_s=clock(),
     )
-    lock = threading.Lock()
-    arrived = threading.Event()
-    inbox: list[FollowerCommand] = []
+    lock = threading.Lock()  # the backend is used from the callback and from the loop
 
     def on_command(key: str, payload: bytes) -> None:
         try:
@@ -68,36 +72,38 @@ def run_follower(
                 core.rejects.reject("follower_command", exc.kind, str(exc))
             return
         with lock:
-            inbox[:] = [command]  # latest wins
-        arrived.set()
+            core.on_command(command, clock())
 
-    states = bus.publisher(keys.follower_state(session, config.follower_id))
-    events = bus.publisher(keys.task_events(session), reliable=True)
+    states = bus.publisher(keys.follower_state(session, config.follower_id), "telemetry")
+    event_publisher = bus.publisher(keys.task_events(session), "event")
     bus.subscribe(keys.follower_command(session, config.follower_id), on_command)
     bus.declare_alive("follower", config.follower_id)
+    rate_hz = config.rate_hz or backend.control_rate_hz
+    state_rate_hz = min(config.state_rate_hz, rate_hz)  # a state per cycle at most
     log.info(
-        "follower %s: backend %s at %.0f Hz, watchdog %.0f ms",
+        "follower %s: backend %s at %.0f Hz, state at %.0f Hz, watchdog %.0f ms",
         config.follower_id,
         backend,
-        config.rate_hz,
+        rate_hz,
+        state_rate_hz,
         config.watchdog_s * 1e3,
     )
 
-    deadlines = Deadlines(config.rate_hz, clock())
+    start_s = clock()
+    deadlines = Deadlines(rate_hz, start_s)
+    state_deadlines = Deadlines(state_rate_hz, start_s)
     while not stop.is_set():
-        arrived.wait(max(deadlines.next_s - clock(), 0.0))
+        deadlines.sleep_until_next(clock, stop)
         now_s = clock()
         with lock:
-            command = inbox.pop() if inbox else None
-            arrived.clear()
-        if command is not None:
-            core.on_command(command, now_s)
-        if now_s < deadlines.next_s:
-            continue
-        state = core.tick(deadlines.period_s, now_s)
-        states.put(state)
-        for event in core.take_events(now_s):
-            events.put(event)
+            core.tick(deadlines.period_s, now_s)
+            state = core.state(now_s) if now_s >= state_deadlines.next_s else None
+            events = core.take_events(now_s)
+        if state is not None:
+            states.put(state)
+            state_deadlines.advance(now_s)
+        for event in events:
+            event_publisher.put(event)
             log.log(
                 logging.DEBUG if event.kind == "click" else logging.INFO,
                 "trial %d: %s%s",
@@ -105,7 +111,6 @@ def run_follower(
                 event.kind,
                 f" {event.metrics}" if event.metrics else "",
             )
-        deadlines.advance(clock())
         if config.exit_when_done and backend.finished:
             log.info("follower %s: task finished", config.follower_id)
             break

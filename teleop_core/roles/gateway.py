@@ -1,7 +1,9 @@
 """The gateway process: a thin shell that feeds ``GatewayCore`` from the bus and wakes at due times.
 
-Subscriber callbacks only decode, queue and notify. One release thread sleeps on a condition until
-the earliest due message (or the next status tick) and publishes what is due; it is never polled.
+Subscriber callbacks decode and queue. A message that is already due (no delay, or a line that is
+behind) goes out from the callback at once; otherwise one release thread sleeps on a condition
+until the earliest due message (or the next status tick) and publishes it then: nothing is polled.
+Releases publish while holding the lock, so the two paths can never reorder messages.
 """
 
 from __future__ import annotations
@@ -63,9 +65,24 @@ def run_gateway(config: GatewayConfig, bus: Bus, stop: threading.Event, clock: C
     )
     wake = threading.Condition()
     sleeping_until = [math.inf]  # the release thread's wake-up time: notify only if a message is due sooner
+    commands = bus.publisher(keys.follower_command(session, config.follower_id), "control")
+    feedback = bus.publisher(keys.leader_feedback(session, config.leader_id), "telemetry")
+    status = bus.publisher(keys.gateway_status(session), "telemetry")
 
-    def arrived(due_s: float | None) -> None:
-        if due_s is not None and due_s < sleeping_until[0]:
+    def release(now_s: float) -> None:  # call holding ``wake``
+        out_commands, out_feedback = core.release(now_s)
+        for command in out_commands:
+            commands.put(command)
+        for payload in out_feedback:
+            feedback.put_bytes(payload)
+
+    def arrived(due_s: float | None) -> None:  # call holding ``wake``
+        if due_s is None:
+            return
+        now_s = clock()
+        if due_s <= now_s:
+            release(now_s)  # due already: a hand-over to the release thread would only add a wake-up
+        elif due_s < sleeping_until[0]:
             wake.notify()
 
     def on_sample(key: str, payload: bytes) -> None:
@@ -98,9 +115,6 @@ def run_gateway(config: GatewayConfig, bus: Bus, stop: threading.Event, clock: C
         with wake:
             core.on_task_event(event, clock())
 
-    commands = bus.publisher(keys.follower_command(session, config.follower_id))
-    feedback = bus.publisher(keys.leader_feedback(session, config.leader_id))
-    status = bus.publisher(keys.gateway_status(session))
     bus.subscribe(keys.leader_sample(session, config.leader_id), on_sample)
     bus.subscribe(keys.follower_state(session, config.follower_id), on_state)
     bus.subscribe(keys.task_events(session), on_event)
@@ -128,14 +142,10 @@ def run_gateway(config: GatewayConfig, bus: Bus, stop: threading.Event, clock: C
                 wake.wait(min(wake_s - now_s, 0.5))  # bounded, so a stop request is seen promptly
                 sleeping_until[0] = -math.inf  # awake: arrivals need not notify
                 continue
-            out_commands, out_feedback = core.release(now_s)
+            release(now_s)
             out_status = None
             if now_s >= next_status_s:
                 out_status = core.status(now_s)
                 next_status_s = max(next_status_s + status_period_s, now_s)
-        for command in out_commands:
-            commands.put(command)
-        for payload in out_feedback:
-            feedback.put_bytes(payload)
         if out_status is not None:
             status.put(out_status)

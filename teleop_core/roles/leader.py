@@ -17,7 +17,7 @@ from teleop_core.bus import Bus, BusConfig
 from teleop_core.clock import Clock, Deadlines, monotonic
 from teleop_core.messages import FollowerState, LeaderSample, MessageError, decode
 from teleop_core.rejects import RejectCounter
-from teleop_core.rtt import RttFilter
+from teleop_core.rtt import RttFilter, echo_hold_s
 
 log = logging.getLogger(__name__)
 
@@ -52,7 +52,7 @@ def run_leader(
         with lock:
             latest[:] = [state]
 
-    samples = bus.publisher(keys.leader_sample(session, config.leader_id))
+    samples = bus.publisher(keys.leader_sample(session, config.leader_id), "control")
     bus.subscribe(keys.leader_feedback(session, config.leader_id), on_feedback)
     bus.declare_alive("leader", config.leader_id)
     log.info("leader %s: device %s at %.0f Hz", config.leader_id, device, device.rate_hz)
@@ -67,7 +67,7 @@ def run_leader(
             state = latest.pop() if latest else None
         if state is not None:
             if state.leader_t_s is not None and start_s <= state.leader_t_s <= now_s:
-                rtt.add(sent_s=state.leader_t_s, now_s=now_s)
+                rtt.add(sent_s=state.leader_t_s, now_s=now_s, held_s=echo_hold_s(state))
             device.observe(state, rtt_s=rtt.filtered_s, now_s=now_s)
         out = device.sample(now_s)
         if out is None:

@@ -39,13 +39,18 @@ def _command(
     )
 
 
+def _cycle(core: FollowerCore, now_s: float) -> FollowerState:
+    core.tick(DT_S, now_s)
+    return core.state(now_s)
+
+
 def _offset(state: FollowerState) -> tuple[float, float]:
     return (state.position[0] - CENTRE[0], state.position[1] - CENTRE[1])
 
 
 def test_holds_at_the_ring_centre_until_the_first_command() -> None:
     core = _core()
-    state = core.tick(DT_S, 0.5)
+    state = _cycle(core, 0.5)
     assert state.holding and core.holding
     assert state.position == CENTRE
     assert state.command_seq is None and state.leader_seq is None
@@ -58,7 +63,7 @@ def test_state_echoes_the_last_applied_command() -> None:
     core = _core()
     core.on_command(_command(1, 0.0), 0.010)
     core.on_command(_command(2, 5.0, engaged=False, scale=0.25), 0.020)
-    state = core.tick(DT_S, 0.021)
+    state = _cycle(core, 0.021)
     assert (state.sender, state.seq, state.t_s) == ("fol", 1, 0.021)
     assert not state.holding
     assert state.command_seq == 2 and state.leader_seq == 1002
@@ -68,16 +73,16 @@ def test_state_echoes_the_last_applied_command() -> None:
     assert state.commands_applied == 2 and core.commands_applied == 2
     assert _offset(state) == (5.0, 0.0)
     assert state.task is not None and state.task.trial == 0
-    assert core.tick(DT_S, 0.022).seq == 2
+    assert _cycle(core, 0.022).seq == 2
     assert decode(encode(state), FollowerState) == state
 
 
 def test_the_first_command_is_taken_as_relative_to_where_the_follower_is() -> None:
     core = _core()
     core.on_command(_command(1, -300.0, 100.0), 0.0)  # the gateway's frame is off by (-300, 100)
-    assert _offset(core.tick(DT_S, 0.001)) == (0.0, 0.0)
+    assert _offset(_cycle(core, 0.001)) == (0.0, 0.0)
     core.on_command(_command(2, -290.0, 95.0), 0.01)
-    assert _offset(core.tick(DT_S, 0.011)) == (10.0, -5.0)
+    assert _offset(_cycle(core, 0.011)) == (10.0, -5.0)
 
 
 def _stream(core: FollowerCore, commands: list[tuple[float, float]], *, tick: bool = True) -> FollowerState:
@@ -86,7 +91,7 @@ def _stream(core: FollowerCore, commands: list[tuple[float, float]], *, tick: bo
     for seq, (t_s, x) in enumerate(commands, start=1):
         core.on_command(_command(seq, x), t_s)
         if tick:
-            state = core.tick(DT_S, t_s)
+            state = _cycle(core, t_s)
     assert state is not None or not tick
     return state  # type: ignore[return-value]
 
@@ -95,21 +100,21 @@ def test_watchdog_holds_and_resume_re_bases_without_a_jump() -> None:
     core = _core()
     state = _stream(core, [(k * 0.01, float(k)) for k in range(11)])  # to +10 px at t = 0.1
     assert _offset(state) == (10.0, 0.0) and not state.holding
-    assert not core.tick(DT_S, 0.1 + WATCHDOG_S).holding  # exactly the limit: still fresh
-    state = core.tick(DT_S, 0.1 + WATCHDOG_S + 0.001)
+    assert not _cycle(core, 0.1 + WATCHDOG_S).holding  # exactly the limit: still fresh
+    state = _cycle(core, 0.1 + WATCHDOG_S + 0.001)
     assert state.holding
     assert _offset(state) == (10.0, 0.0)
     for k in range(300):  # no commands for 0.3 s: it stays held where it was
-        state = core.tick(DT_S, 0.202 + k * DT_S)
+        state = _cycle(core, 0.202 + k * DT_S)
     assert state.holding and _offset(state) == (10.0, 0.0)
     # the stream comes back having moved on to +150 px: the follower re-bases instead of jumping
     core.on_command(_command(50, 150.0), 0.6)
-    state = core.tick(DT_S, 0.6)
+    state = _cycle(core, 0.6)
     assert not state.holding
     assert _offset(state) == (10.0, 0.0)
     assert state.command_seq == 50
     core.on_command(_command(51, 153.0, -2.0), 0.61)
-    assert _offset(core.tick(DT_S, 0.61)) == pytest.approx((13.0, -2.0))
+    assert _offset(_cycle(core, 0.61)) == pytest.approx((13.0, -2.0))
 
 
 def test_a_stall_without_ticks_still_ends_in_a_re_base() -> None:
@@ -118,7 +123,7 @@ def test_a_stall_without_ticks_still_ends_in_a_re_base() -> None:
     core.on_command(_command(2, 4.0), 0.01)
     # the follower's own loop stalls for 0.5 s; meanwhile the command stream moved by 300 px
     core.on_command(_command(3, 304.0), 0.51)
-    state = core.tick(DT_S, 0.51)
+    state = _cycle(core, 0.51)
     assert _offset(state) == (4.0, 0.0)
     assert not state.holding
 
@@ -126,17 +131,17 @@ def test_a_stall_without_ticks_still_ends_in_a_re_base() -> None:
 def test_speed_limit_clamps_the_step_and_flags_it() -> None:
     core = _core(max_speed=200.0)  # px/s
     core.on_command(_command(1, 0.0), 1.0)  # the first command is never limited
-    state = core.tick(DT_S, 1.0)
+    state = _cycle(core, 1.0)
     assert "speed_limited" not in state.flags
     core.on_command(_command(2, 50.0), 1.05)  # 50 px in 0.05 s: only 10 px allowed
-    state = core.tick(DT_S, 1.05)
+    state = _cycle(core, 1.05)
     assert _offset(state) == pytest.approx((10.0, 0.0))
     assert "speed_limited" in state.flags
     core.on_command(_command(3, 50.0), 1.1)  # still behind: 10 px more
-    state = core.tick(DT_S, 1.1)
+    state = _cycle(core, 1.1)
     assert _offset(state) == pytest.approx((20.0, 0.0)) and "speed_limited" in state.flags
     core.on_command(_command(4, 25.0), 1.15)  # 5 px away: reached, flag cleared
-    state = core.tick(DT_S, 1.15)
+    state = _cycle(core, 1.15)
     assert _offset(state) == pytest.approx((25.0, 0.0)) and "speed_limited" not in state.flags
 
 
@@ -144,25 +149,25 @@ def test_speed_limit_keeps_the_direction() -> None:
     core = _core(max_speed=200.0)
     core.on_command(_command(1, 0.0), 0.0)
     core.on_command(_command(2, 30.0, 40.0), 0.05)  # 50 px away, 10 px allowed
-    assert _offset(core.tick(DT_S, 0.05)) == pytest.approx((6.0, 8.0))
+    assert _offset(_cycle(core, 0.05)) == pytest.approx((6.0, 8.0))
 
 
 def test_speed_limit_of_a_repeated_command_at_the_same_instant_allows_nothing() -> None:
     core = _core(max_speed=100.0)
     core.on_command(_command(1, 0.0), 1.0)
     core.on_command(_command(2, 10.0), 1.0)
-    assert _offset(core.tick(DT_S, 1.0)) == (0.0, 0.0)
+    assert _offset(_cycle(core, 1.0)) == (0.0, 0.0)
 
 
 def test_backend_clamping_is_reported_in_the_flags() -> None:
     core = _core()
     core.on_command(_command(1, 0.0), 0.0)
     core.on_command(_command(2, 5000.0, -5000.0), 0.01)
-    state = core.tick(DT_S, 0.01)
+    state = _cycle(core, 0.01)
     assert state.position == (2560.0, 0.0, 0.0)
     assert state.flags == ("clamped",)
     core.on_command(_command(3, 0.0), 0.02)
-    assert core.tick(DT_S, 0.02).flags == ()
+    assert _cycle(core, 0.02).flags == ()
 
 
 def test_events_are_stamped_with_sender_and_sequence() -> None:
@@ -202,9 +207,9 @@ def test_position_is_continuous_across_random_stalls(seed: int) -> None:
         t_s += gap_s
         x += step + (float(rng.normal() * 200) if gap_s > WATCHDOG_S else 0.0)  # the stream moved on
         if rng.random() < 0.5:
-            core.tick(DT_S, t_s - gap_s / 2)
+            _cycle(core, t_s - gap_s / 2)
         core.on_command(_command(seq, x), t_s)
-        state = core.tick(DT_S, t_s)
+        state = _cycle(core, t_s)
         if previous is not None:
             moved = abs(state.position[0] - previous[0])
             assert moved <= abs(step) + 1e-9
