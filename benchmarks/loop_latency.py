@@ -1,7 +1,7 @@
 """Loop latency of the real processes: leader → gateway → follower over loopback Zenoh.
 
     .venv/bin/python benchmarks/loop_latency.py [--duration-s 30] [--rate-hz 1000] [--delays 0,0.25]
-                                                [--follower-rate-hz 1000] [--out PATH]
+                                                [--state-rate-hz 100] [--out PATH]
 
 For each emulated round-trip delay D (``--delays``, seconds), the benchmark opens the loopback hub
 endpoint (its own Zenoh session, as ``telescale demo`` does) and starts three separate ``telescale``
@@ -17,10 +17,11 @@ comparing stamps across processes is valid here, for a benchmark only, never in 
 * The window is the set of leader samples whose leader stamp ``leader_t_s`` lies in [t0, t1).
 * **Overhead beyond the configured delay** (one way, leader → follower): for each applied command
   echoed in a follower state, ``applied_t_s − leader_t_s − D/2`` (follower clock at application
-  minus leader clock at sampling). The follower publishes one state per cycle carrying only the
-  last applied command, so a command that is superseded within the same cycle is not observed; its
-  ``commands_applied`` counter says exactly how many were applied, and ``coverage`` = observed /
-  applied is reported. Run ``--follower-rate-hz 2000`` for (near) full coverage at a CPU cost.
+  minus leader clock at sampling). The follower runs with its defaults: it applies every command
+  the moment it arrives and publishes its state at 100 Hz, echoing the last command applied, so
+  about one command in ten is observed (``coverage``); the observed ones are a sample taken at
+  the state ticks, which are not synchronised with the leader. ``--state-rate-hz 1000`` observes
+  (nearly) all of them, at the CPU cost of a 1 kHz return stream.
 * **Applied-delay error**: for every command (the benchmark subscribes to the command key),
   ``(t_s − gateway_t_s) − D/2``, i.e. gateway clock at release minus gateway clock at arrival,
   minus the configured forward delay. Positive = released late.
@@ -63,6 +64,8 @@ from pathlib import Path
 
 import numpy as np
 
+# run as a script, this folder comes first on sys.path, and its modeling.py would shadow the
+# modeling package: put the repository first
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from teleop_core import keys
@@ -90,7 +93,7 @@ class RunConfig:
     rtt_delay_s: float
     duration_s: float
     rate_hz: float
-    follower_rate_hz: float
+    state_rate_hz: float
 
 
 def cpu_s(pid: int) -> float:
@@ -145,7 +148,7 @@ def run_one(config: RunConfig, trajectory: Path, interrupted: threading.Event) -
         group.start(
             "follower",
             telescale_command(
-                "follower", "--backend", "cursor2d", "--rate-hz", f"{config.follower_rate_hz:g}", *common
+                "follower", "--backend", "cursor2d", "--state-rate-hz", f"{config.state_rate_hz:g}", *common
             ),
         )
         group.start("gateway", telescale_command("gateway", "--delay", f"{config.rtt_delay_s:g}", *common))
@@ -353,9 +356,7 @@ def format_table(runs: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main(
-    *, duration_s: float, rate_hz: float, delays_s: list[float], follower_rate_hz: float, out: Path
-) -> int:
+def main(*, duration_s: float, rate_hz: float, delays_s: list[float], state_rate_hz: float, out: Path) -> int:
     interrupted = threading.Event()
     previous = signal.signal(signal.SIGTERM, lambda *_: interrupted.set())
     runs = []
@@ -364,7 +365,7 @@ def main(
             trajectory = write_trajectory(Path(tmp) / "circle.csv")
             for delay_s in delays_s:
                 log.info("D = %g s round trip: %g s at %g Hz", delay_s, duration_s, rate_hz)
-                config = RunConfig(delay_s, duration_s, rate_hz, follower_rate_hz)
+                config = RunConfig(delay_s, duration_s, rate_hz, state_rate_hz)
                 run = run_one(config, trajectory, interrupted)
                 run["targets"] = judge(run)
                 runs.append(run)
@@ -388,7 +389,7 @@ def main(
                 "config": {
                     "duration_s": duration_s,
                     "rate_hz": rate_hz,
-                    "follower_rate_hz": follower_rate_hz,
+                    "state_rate_hz": state_rate_hz,
                     "warmup_s": WARMUP_S,
                     "delays_s": delays_s,
                 },
@@ -426,7 +427,10 @@ if __name__ == "__main__":
         help="round-trip delays, s, comma-separated (default 0,0.25)",
     )
     parser.add_argument(
-        "--follower-rate-hz", type=float, default=1000.0, help="follower cycle and state rate (default 1000)"
+        "--state-rate-hz",
+        type=float,
+        default=100.0,
+        help="follower state rate (default 100, the follower's own)",
     )
     parser.add_argument("--out", type=Path, default=RESULTS, help=f"JSON output (default {RESULTS})")
     args = parser.parse_args()
@@ -438,7 +442,7 @@ if __name__ == "__main__":
             duration_s=args.duration_s,
             rate_hz=args.rate_hz,
             delays_s=args.delays,
-            follower_rate_hz=args.follower_rate_hz,
+            state_rate_hz=args.state_rate_hz,
             out=args.out,
         )
     )
