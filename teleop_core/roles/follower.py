@@ -20,7 +20,7 @@ from teleop_core import keys
 from teleop_core.bus import Bus, BusConfig
 from teleop_core.clock import Clock, Deadlines, monotonic
 from teleop_core.follower_core import FollowerCore
-from teleop_core.messages import FollowerCommand, MessageError, decode
+from teleop_core.messages import FollowerCommand
 
 log = logging.getLogger(__name__)
 
@@ -64,19 +64,14 @@ def run_follower(
     )
     lock = threading.Lock()  # the backend is used from the callback and from the loop
 
-    def on_command(key: str, payload: bytes) -> None:
-        try:
-            command = decode(payload, FollowerCommand)
-        except MessageError as exc:
-            with lock:
-                core.rejects.reject("follower_command", exc.kind, str(exc))
-            return
-        with lock:
-            core.on_command(command, clock())
-
     states = bus.publisher(keys.follower_state(session, config.follower_id), "telemetry")
     event_publisher = bus.publisher(keys.task_events(session), "event")
-    bus.subscribe(keys.follower_command(session, config.follower_id), on_command)
+    bus.subscribe(
+        keys.follower_command(session, config.follower_id),
+        core.rejects.guard(
+            FollowerCommand, "follower_command", lambda c, _: core.on_command(c, clock()), lock=lock
+        ),
+    )
     bus.declare_alive("follower", config.follower_id)
     rate_hz = config.rate_hz or backend.control_rate_hz
     state_rate_hz = min(config.state_rate_hz, rate_hz)  # a state per cycle at most

@@ -20,7 +20,7 @@ from teleop_core.bus import Bus, BusConfig
 from teleop_core.clock import Clock, monotonic
 from teleop_core.delay_line import DelayLine, DelayModel, FixedDelay
 from teleop_core.gateway_core import GatewayCore
-from teleop_core.messages import FollowerState, LeaderSample, MessageError, TaskEvent, decode
+from teleop_core.messages import FollowerState, LeaderSample, TaskEvent
 from teleop_core.scaling import FixedScale, ScalePolicy
 
 log = logging.getLogger(__name__)
@@ -85,39 +85,19 @@ def run_gateway(config: GatewayConfig, bus: Bus, stop: threading.Event, clock: C
         elif due_s < sleeping_until[0]:
             wake.notify()
 
-    def on_sample(key: str, payload: bytes) -> None:
-        try:
-            sample = decode(payload, LeaderSample)
-        except MessageError as exc:
-            with wake:
-                core.rejects.reject("leader_sample", exc.kind, str(exc))
-            return
-        with wake:
-            arrived(core.on_sample(sample, clock()))
-
-    def on_state(key: str, payload: bytes) -> None:
-        try:
-            state = decode(payload, FollowerState)
-        except MessageError as exc:
-            with wake:
-                core.rejects.reject("follower_state", exc.kind, str(exc))
-            return
-        with wake:
-            arrived(core.on_state(state, payload, clock()))
-
-    def on_event(key: str, payload: bytes) -> None:
-        try:
-            event = decode(payload, TaskEvent)
-        except MessageError as exc:
-            with wake:
-                core.rejects.reject("task_event", exc.kind, str(exc))
-            return
-        with wake:
-            core.on_task_event(event, clock())
-
-    bus.subscribe(keys.leader_sample(session, config.leader_id), on_sample)
-    bus.subscribe(keys.follower_state(session, config.follower_id), on_state)
-    bus.subscribe(keys.task_events(session), on_event)
+    guard = core.rejects.guard
+    bus.subscribe(
+        keys.leader_sample(session, config.leader_id),
+        guard(LeaderSample, "leader_sample", lambda s, _: arrived(core.on_sample(s, clock())), lock=wake),
+    )
+    bus.subscribe(
+        keys.follower_state(session, config.follower_id),
+        guard(FollowerState, "follower_state", lambda s, p: arrived(core.on_state(s, p, clock())), lock=wake),
+    )
+    bus.subscribe(
+        keys.task_events(session),
+        guard(TaskEvent, "task_event", lambda e, _: core.on_task_event(e, clock()), lock=wake),
+    )
     bus.declare_alive("gateway", config.gateway_id)
     log.info(
         "gateway %s: %s -> %s, forward %s, return %s, loss %.3f, policy %s",

@@ -15,7 +15,7 @@ from robots.base import LeaderDevice
 from teleop_core import keys
 from teleop_core.bus import Bus, BusConfig
 from teleop_core.clock import Clock, Deadlines, monotonic
-from teleop_core.messages import FollowerState, LeaderSample, MessageError, decode
+from teleop_core.messages import FollowerState, LeaderSample
 from teleop_core.rejects import RejectCounter
 from teleop_core.rtt import RttFilter, echo_hold_s
 
@@ -43,17 +43,14 @@ def run_leader(
     latest: list[FollowerState] = []
     lock = threading.Lock()
 
-    def on_feedback(key: str, payload: bytes) -> None:
-        try:
-            state = decode(payload, FollowerState)
-        except MessageError as exc:
-            rejects.reject("leader_feedback", exc.kind, str(exc))
-            return
-        with lock:
-            latest[:] = [state]
+    def keep_latest(state: FollowerState, payload: bytes) -> None:
+        latest[:] = [state]
 
     samples = bus.publisher(keys.leader_sample(session, config.leader_id), "control")
-    bus.subscribe(keys.leader_feedback(session, config.leader_id), on_feedback)
+    bus.subscribe(
+        keys.leader_feedback(session, config.leader_id),
+        rejects.guard(FollowerState, "leader_feedback", keep_latest, lock=lock),
+    )
     bus.declare_alive("leader", config.leader_id)
     log.info("leader %s: device %s at %.0f Hz", config.leader_id, device, device.rate_hz)
 
