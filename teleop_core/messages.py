@@ -151,7 +151,9 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
 
 _encoder = msgspec.json.Encoder()
 _BOUND = re.compile(r"Expected `\w+` [<>]=? ")  # msgspec's wording for a violated ge/gt/le/lt
-_decoders: dict[type[Message], msgspec.json.Decoder] = {t: msgspec.json.Decoder(t) for t in ALL_MESSAGES}
+# One decoder for the union of all types: unlike a decoder of a single tagged type, it insists on the
+# ``type`` tag, so an untagged payload cannot pass for the expected type.
+_decoder = msgspec.json.Decoder(LeaderSample | FollowerCommand | FollowerState | GatewayStatus | TaskEvent)
 
 
 class MessageError(ValueError):
@@ -169,11 +171,16 @@ def encode(message: Message) -> bytes:
 def decode(payload: bytes, message_type: type[M]) -> M:
     """Decode and validate; raises ``MessageError`` (kind: malformed, schema, range or non_finite)."""
     try:
-        return _decoders[message_type].decode(payload)
+        message = _decoder.decode(payload)
     except msgspec.ValidationError as exc:
         raise MessageError(_validation_kind(str(exc)), str(exc)) from None
     except msgspec.DecodeError as exc:
         raise MessageError("malformed", str(exc)) from None
+    if type(message) is not message_type:
+        raise MessageError(
+            "schema", f"expected a {_snake(message_type.__name__)}, got a {_snake(type(message).__name__)}"
+        )
+    return message
 
 
 def _validation_kind(detail: str) -> str:

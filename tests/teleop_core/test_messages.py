@@ -355,3 +355,16 @@ def test_an_id_with_a_trailing_newline_is_rejected() -> None:
     with pytest.raises(MessageError) as info:
         decode(payload, LeaderSample)
     assert info.value.kind == "schema"
+
+
+def test_a_payload_without_its_type_tag_is_rejected() -> None:
+    payload = encode(EXAMPLES[LeaderSample]).replace(b'"type":"leader_sample",', b"", 1)
+    with pytest.raises(MessageError) as info:
+        decode(payload, LeaderSample)
+    assert info.value.kind == "schema" and "type" in str(info.value)
+
+
+def test_a_message_of_another_type_names_both_types() -> None:
+    with pytest.raises(MessageError, match="expected a leader_sample, got a follower_state") as info:
+        decode(encode(EXAMPLES[FollowerState]), LeaderSample)
+    assert info.value.kind == "schema"
