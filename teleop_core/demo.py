@@ -173,7 +173,7 @@ def run_demo(config: DemoConfig, *, out: Path | None = None) -> int:
             )
             group.start(
                 "leader",
-                telescale_command("leader", "--device", "sim-operator", "-o", f"seed={config.seed}", *common),
+                telescale_command("leader", "--device", "sim-operator", "--seed", str(config.seed), *common),
             )
             deadline = time.monotonic() + config.timeout_s * config.trials + 10.0
             while not finished.wait(0.2):

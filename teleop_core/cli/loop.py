@@ -98,6 +98,9 @@ def register(
     )
     p.add_argument("--device", default="sim-operator", help="leader device plug-in (default: sim-operator)")
     p.add_argument("--id", dest="leader_id", default="leader", help="leader id in the keys (default: leader)")
+    p.add_argument(
+        "--seed", type=int, help="the device's seed (sim-operator: which simulated user), as -o seed=N"
+    )
     _options_argument(p, "device")
     add_bus_arguments(p)
     p.set_defaults(handler=_leader)
@@ -274,11 +277,11 @@ def _leader(args: argparse.Namespace) -> int:
     from teleop_core.roles.leader import LeaderConfig, run_leader
 
     try:
+        options = plugins.parse_options(args.options)
+        if args.seed is not None:
+            options["seed"] = args.seed
         config = LeaderConfig(
-            bus=bus_config(args),
-            leader_id=args.leader_id,
-            device=args.device,
-            options=plugins.parse_options(args.options),
+            bus=bus_config(args), leader_id=args.leader_id, device=args.device, options=options
         )
         device = plugins.make_leader(config.device, config.options)
     except ValueError as exc:

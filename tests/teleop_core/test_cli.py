@@ -151,3 +151,12 @@ def test_import_raw_needs_a_user(tmp_path: Path, capsys: pytest.CaptureFixture[s
     assert main(["import", "motionscaling", str(tmp_path), "--out", str(tmp_path / "x.csv")]) == 2
     assert "needs --user" in capsys.readouterr().err
     assert not (tmp_path / "x.csv").exists()
+
+
+def test_leader_seed_flag_is_the_device_seed_and_a_device_without_one_says_so(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    trajectory = tmp_path / "t.csv"
+    trajectory.write_text("t_s,x,y\n0,0,0\n1,1,1\n")
+    assert main(["leader", "--device", "scripted", "-o", f"path={trajectory}", "--seed", "3"]) == 2
+    assert "has no option ['seed']" in capsys.readouterr().err
