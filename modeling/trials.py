@@ -111,6 +111,6 @@ def _rows(mask: pd.Series) -> str:
 
 
 def _format_value(value: Any) -> Any:
-    if isinstance(value, float):
-        return repr(value) if math.isfinite(value) else ""
+    if isinstance(value, float):  # np.float64 too: repr(float(...)) keeps it a plain number
+        return repr(float(value)) if math.isfinite(value) else ""
     return value

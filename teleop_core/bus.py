@@ -1,8 +1,9 @@
 """The bus: Zenoh session setup, publishers, subscribers and liveliness. The only module that imports zenoh.
 
 Every process opens one session with ``with open_bus(config) as bus:`` and declares everything inside
-it. Callbacks run on Zenoh's threads while holding the GIL, so the handlers given to ``subscribe``
-must be tiny: decode, store, notify.
+it. Handlers given to ``subscribe`` run on the Zenoh thread that received the sample, holding the
+GIL, so they must be short and never wait: decode, validate, and hand the message on (the follower
+stores a setpoint, the gateway queues or releases a due message); anything slow belongs in a loop.
 """
 
 from __future__ import annotations
@@ -124,7 +125,7 @@ class Bus:
 
     def alive(self, timeout_s: float = 1.0) -> set[str]:
         """Keys of the liveliness tokens currently on the bus, as ``<role>/<id>``."""
-        prefix = f"{keys.ROOT}/{self.config.session}/alive/"
+        prefix = keys.alive_any(self.config.session).removesuffix("**")
         replies = self.session.liveliness().get(keys.alive_any(self.config.session), timeout=timeout_s)
         return {str(r.ok.key_expr).removeprefix(prefix) for r in replies if r.ok is not None}
 
@@ -144,7 +145,10 @@ class Bus:
 @contextmanager
 def open_bus(config: BusConfig, *, stop: threading.Event | None = None) -> Iterator[Bus]:
     """Open a session; a client waits (retrying every 0.2 s) until its router is reachable."""
-    conf = zenoh_config(config)
+    try:
+        conf = zenoh_config(config)
+    except zenoh.ZError as exc:
+        raise ConnectionError(f"invalid Zenoh configuration: {exc}") from None
     for attempt in itertools.count():
         try:
             session = zenoh.open(conf)

@@ -1,15 +1,15 @@
 """The follower runner's logic around any backend: watchdog, resume without a jump, speed limit.
 
-A command older than ``watchdog_s`` makes the follower hold where it is. When commands come back,
-the follower re-bases on them: it keeps the offset between where it is and what the first new
-command asks, so a hold (a dead gateway, a lost stretch of the stream) never ends in a jump. Pure
-and clock-injected, like the gateway core.
+When no command has arrived for ``watchdog_s`` the follower holds where it is. When commands come
+back, the follower re-bases on them: it keeps the offset between where it is and what the first
+new command asks, so a hold (a dead gateway, a lost stretch of the stream) never ends in a jump.
+A command older than one already applied from the same sender (a duplicate, or reordered on the
+way) is rejected: setpoints are latest-wins. Pure and clock-injected, like the gateway core.
 """
 
 from __future__ import annotations
 
 import logging
-import math
 
 import numpy as np
 
@@ -45,7 +45,6 @@ class FollowerCore:
         self._position = np.array(backend.state().position, dtype=float)
         self._last: FollowerCommand | None = None
         self._applied: Setpoint | None = None
-        self._last_command_s = -math.inf
         self._applied_s: float | None = None
         self._limited = False
         self.commands_applied = 0
@@ -53,6 +52,16 @@ class FollowerCore:
 
     def on_command(self, command: FollowerCommand, now_s: float) -> None:
         self._check_watchdog(now_s)  # a stall with no tick in between must end in a re-base too
+        last = self._last
+        # after a hold anything goes: a restarted gateway numbers its commands from 1 again
+        if (
+            not self.holding
+            and last is not None
+            and command.sender == last.sender
+            and command.seq <= last.seq
+        ):
+            self.rejects.reject("follower_command", "out_of_order", f"seq {command.seq} after {last.seq}")
+            return
         target = np.asarray(command.position, dtype=float)
         if self.holding:
             self._offset = self._position - target
@@ -83,7 +92,7 @@ class FollowerCore:
         )
         self._position = np.array(self._applied.position, dtype=float)
         self._last = command
-        self._last_command_s = self._applied_s = now_s
+        self._applied_s = now_s
         self.commands_applied += 1
 
     def tick(self, dt_s: float, now_s: float) -> None:
@@ -120,12 +129,12 @@ class FollowerCore:
         )
 
     def _check_watchdog(self, now_s: float) -> None:
-        if not self.holding and now_s - self._last_command_s > self.watchdog_s:
+        if not self.holding and self._applied_s is not None and now_s - self._applied_s > self.watchdog_s:
             self.holding = True
             log.warning(
                 "%s holding: no command for %.0f ms (watchdog %.0f ms)",
                 self.sender,
-                (now_s - self._last_command_s) * 1e3,
+                (now_s - self._applied_s) * 1e3,
                 self.watchdog_s * 1e3,
             )
 

@@ -8,7 +8,6 @@ way from a simulated clock.
 from __future__ import annotations
 
 import logging
-import math
 from dataclasses import dataclass
 
 from teleop_core.delay_line import DelayLine
@@ -51,7 +50,9 @@ class GatewayCore:
         self._seq = {"command": 0, "status": 0}
         self._follower_known = False
         self._last_sample: LeaderSample | None = None
-        self._last_echo_s = -math.inf  # gateway_t_s of the newest echo the RTT has used
+        # gateway_t_s of the newest echo the RTT has used; echoes stamped before this gateway
+        # started come from another process (a gateway that was restarted) and are ignored
+        self._last_echo_s = now_s
         self._last_heard_s = {"leader": -1e9, "follower": -1e9}
         self.forwarded = 0
         self.returned = 0
@@ -95,8 +96,7 @@ class GatewayCore:
         feedback = []
         for released in self.back.pop_due(now_s):
             state = released.item.state
-            # one RTT sample per command, from its first echo: the states after it repeat the same
-            # echo, and would add the command's age to the round trip
+            # one RTT sample per command, from its first echo: later states repeat the same echo
             if state.gateway_t_s is not None and self._last_echo_s < state.gateway_t_s <= now_s:
                 self._last_echo_s = state.gateway_t_s
                 self.rtt.add(sent_s=state.gateway_t_s, now_s=now_s, held_s=echo_hold_s(state))

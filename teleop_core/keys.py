@@ -1,7 +1,9 @@
 """Key expressions: the only place they are built.
 
-Form: ``telescale/<session>/<role>/<id>/<topic>``; segments are lowercase ``[a-z0-9_-]`` and are
-validated here, so a typo in a session or device id fails at start-up, not as silence on the bus.
+Form: ``telescale/<session>/<role>/<id>/<topic>`` for leaders and followers, and
+``telescale/<session>/gateway/status`` and ``…/task/events`` for the one gateway and task of a
+session (a second pair runs in its own session). Segments are lowercase ``[a-z0-9_-]``, validated
+here, so a typo in a session or device id fails at start-up, not as silence on the bus.
 Wildcards appear only in the subscription helpers (``*_any``, ``session_all``).
 """
 

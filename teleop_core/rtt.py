@@ -31,15 +31,21 @@ class RttFilter:
             raise ValueError(f"time_constant_s must be > 0, got {time_constant_s}")
         self.time_constant_s = time_constant_s
         self.last_s: float | None = None
+        self.skipped = 0
         self.filtered_s: float | None = None
         self._last_update_s: float | None = None
 
-    def add(self, *, sent_s: float, now_s: float, held_s: float = 0.0) -> float:
+    def add(self, *, sent_s: float, now_s: float, held_s: float = 0.0) -> float | None:
         """One echo: ``sent_s`` stamped here, back at ``now_s``; ``held_s`` is how long the echo
-        waited at the far end for a message to ride on (a duration on its clock, so it subtracts)."""
+        waited at the far end for a message to ride on (a duration on its clock, so it subtracts).
+
+        An impossible sample (negative or non-finite: a stale echo, a far clock running fast, a
+        corrupt message) is skipped and returns None: it comes off the wire, so it must not raise.
+        """
         rtt_s = now_s - sent_s - held_s
         if not (math.isfinite(rtt_s) and rtt_s >= 0):
-            raise ValueError(f"an echo must come back after it left: sent {sent_s}, now {now_s}")
+            self.skipped += 1
+            return None
         self.last_s = rtt_s
         if self.filtered_s is None or self._last_update_s is None:
             self.filtered_s = rtt_s

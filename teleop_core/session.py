@@ -31,15 +31,16 @@ class TrialCollector:
         elif event.kind == "task_done":
             self.done = True
         elif event.kind == "trial_end":
-            metrics = dict(event.metrics)
+            # undefined metrics travel as null; a backend may not report every column
+            metrics = {key: math.nan if value is None else value for key, value in event.metrics.items()}
             row: dict[str, float | int | str] = {
                 "user": self.user,
                 "trial": event.trial,
                 "latency_s": self._status.nominal_rtt_s if self._status else math.nan,
                 "scale": metrics.pop("scale", math.nan),
             }
-            row.update({column: metrics.pop(column) for column in METRIC_COLUMNS})
-            row["clutches"] = int(row["clutches"])
+            row.update({column: metrics.pop(column, math.nan) for column in METRIC_COLUMNS})
+            row["clutches"] = int(row["clutches"]) if math.isfinite(row["clutches"]) else math.nan
             row["rtt_measured_s"] = sum(self._rtts_s) / len(self._rtts_s) if self._rtts_s else math.nan
             row.update(metrics)
             self.rows.append(row)

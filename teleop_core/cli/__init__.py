@@ -63,26 +63,32 @@ def _apply_toml_defaults(sub: argparse.ArgumentParser, command: str, path: Path)
         raise UserError(f"cannot read config {path}: {exc.strerror}") from None
     except tomllib.TOMLDecodeError as exc:
         raise UserError(f"config {path} is not valid TOML: {exc}") from None
-    known = {action.dest for action in sub._actions}
-    unknown = sorted(key.replace("-", "_") for key in table if key.replace("-", "_") not in known)
+    actions = {action.dest: action for action in sub._actions}
+    values = {key.replace("-", "_"): value for key, value in table.items()}
+    unknown = sorted(key for key in values if key not in actions)
     if unknown:
         raise UserError(f"config {path} [{command}]: unknown option(s) {unknown}")
-    sub.set_defaults(**{key.replace("-", "_"): value for key, value in table.items()})
+    for key, value in values.items():
+        choices = actions[key].choices
+        if choices is not None and value not in choices:
+            raise UserError(f"config {path} [{command}]: {key} = {value!r} is not one of {sorted(choices)}")
+    # repeatable options (connect, listen, cfg, -o) take the file's list and add the flags' to it
+    sub.set_defaults(**values)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser, registry = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=args.log_level,
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-        stream=sys.stderr,
-    )
     try:
         if args.config is not None:
             _apply_toml_defaults(registry[args.command], args.command, args.config)
             args = parser.parse_args(argv)
+        logging.basicConfig(
+            level=args.log_level,
+            format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+            stream=sys.stderr,
+        )
         handler: Handler = args.handler
         return handler(args)
     except UserError as exc:

@@ -24,6 +24,8 @@ from teleop_core.messages import FollowerCommand
 
 log = logging.getLogger(__name__)
 
+MAX_STEP_PERIODS = 10
+
 
 @dataclass(frozen=True)
 class FollowerConfig:
@@ -34,7 +36,7 @@ class FollowerConfig:
     rate_hz: float | None = None  # None: the backend's own control rate
     state_rate_hz: float = 100.0
     watchdog_s: float = 0.1
-    max_speed: float | None = None
+    max_speed: float | None = None  # backend units per second (px/s, m/s); None: no limit
     exit_when_done: bool = False
 
     def __post_init__(self) -> None:
@@ -43,6 +45,8 @@ class FollowerConfig:
             raise ValueError(f"rate_hz must be in [1, 5000], got {self.rate_hz}")
         if not 1 <= self.state_rate_hz <= 5000:
             raise ValueError(f"state_rate_hz must be in [1, 5000], got {self.state_rate_hz}")
+        if self.max_speed is not None and not self.max_speed > 0:
+            raise ValueError(f"max_speed must be > 0 (backend units/s), got {self.max_speed}")
         if not 0.001 <= self.watchdog_s <= 60:
             raise ValueError(f"watchdog must be in [1 ms, 60 s], got {self.watchdog_s} s")
 
@@ -87,11 +91,15 @@ def run_follower(
     start_s = clock()
     deadlines = Deadlines(rate_hz, start_s)
     state_deadlines = Deadlines(state_rate_hz, start_s)
+    last_tick_s = start_s
     while not stop.is_set():
         deadlines.sleep_until_next(clock, stop)
-        now_s = clock()
         with lock:
-            core.tick(deadlines.period_s, now_s)
+            now_s = clock()  # inside the lock: a command applied meanwhile must not look newer
+            # step the time that passed (after an overrun, more than a period), but never so much
+            # that a stall turns into one huge physics step
+            core.tick(min(now_s - last_tick_s, MAX_STEP_PERIODS * deadlines.period_s), now_s)
+            last_tick_s = now_s
             state = core.state(now_s) if now_s >= state_deadlines.next_s else None
             events = core.take_events(now_s)
         if state is not None:

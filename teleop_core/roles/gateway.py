@@ -3,7 +3,9 @@
 Subscriber callbacks decode and queue. A message that is already due (no delay, or a line that is
 behind) goes out from the callback at once; otherwise one release thread sleeps on a condition
 until the earliest due message (or the next status tick) and publishes it then: nothing is polled.
-Releases publish while holding the lock, so the two paths can never reorder messages.
+Releases publish while holding the lock, so the two paths can never reorder messages; the price is
+that a follower link congested enough to block a command (BLOCK delivery) also holds up the
+intake of samples until it drains, which is the back-pressure a lossless control stream implies.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import numpy as np
 
 from teleop_core import keys
 from teleop_core.bus import Bus, BusConfig
-from teleop_core.clock import Clock, monotonic
+from teleop_core.clock import Clock, Deadlines, monotonic
 from teleop_core.delay_line import DelayLine, DelayModel, FixedDelay
 from teleop_core.gateway_core import GatewayCore
 from teleop_core.messages import FollowerState, LeaderSample, TaskEvent
@@ -48,6 +50,8 @@ class GatewayConfig:
             keys.check_segment(value, what)
         if not 0.0 <= self.loss < 1.0:
             raise ValueError(f"loss must be in [0, 1), got {self.loss}")
+        if self.seed is not None and self.seed < 0:
+            raise ValueError(f"seed must be ≥ 0, got {self.seed}")
         if not 0.1 <= self.status_hz <= 1000:
             raise ValueError(f"status_hz must be in [0.1, 1000], got {self.status_hz}")
 
@@ -110,13 +114,12 @@ def run_gateway(config: GatewayConfig, bus: Bus, stop: threading.Event, clock: C
         config.policy,
     )
 
-    status_period_s = 1.0 / config.status_hz
-    next_status_s = start_s + status_period_s
+    status_ticks = Deadlines(config.status_hz, start_s)
     while not stop.is_set():
         with wake:
             now_s = clock()
             due_s = core.next_due_s()
-            wake_s = min(next_status_s, due_s if due_s is not None else math.inf)
+            wake_s = min(status_ticks.next_s, due_s if due_s is not None else math.inf)
             if wake_s > now_s:
                 sleeping_until[0] = wake_s
                 wake.wait(min(wake_s - now_s, 0.5))  # bounded, so a stop request is seen promptly
@@ -124,8 +127,8 @@ def run_gateway(config: GatewayConfig, bus: Bus, stop: threading.Event, clock: C
                 continue
             release(now_s)
             out_status = None
-            if now_s >= next_status_s:
+            if now_s >= status_ticks.next_s:
                 out_status = core.status(now_s)
-                next_status_s = max(next_status_s + status_period_s, now_s)
+                status_ticks.advance(now_s)
         if out_status is not None:
             status.put(out_status)

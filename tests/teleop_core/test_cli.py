@@ -160,3 +160,12 @@ def test_leader_seed_flag_is_the_device_seed_and_a_device_without_one_says_so(
     trajectory.write_text("t_s,x,y\n0,0,0\n1,1,1\n")
     assert main(["leader", "--device", "scripted", "-o", f"path={trajectory}", "--seed", "3"]) == 2
     assert "has no option ['seed']" in capsys.readouterr().err
+
+
+def test_toml_values_are_checked_against_the_choices(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    config = tmp_path / "c.toml"
+    config.write_text('[gateway]\npolicy = "model"\n')
+    assert main(["gateway", "--config", str(config)]) == 2
+    assert "policy = 'model' is not one of ['fixed', 'schedule']" in capsys.readouterr().err

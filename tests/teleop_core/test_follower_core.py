@@ -214,3 +214,22 @@ def test_position_is_continuous_across_random_stalls(seed: int) -> None:
             moved = abs(state.position[0] - previous[0])
             assert moved <= abs(step) + 1e-9
         previous = state.position
+
+
+def test_a_duplicate_or_reordered_command_is_rejected_not_applied() -> None:
+    core = _core()
+    core.on_command(_command(1, 0.0), 0.001)
+    core.on_command(_command(3, 10.0), 0.002)
+    core.on_command(_command(2, 5.0), 0.003)  # arrived late: older than one already applied
+    core.on_command(_command(3, 10.0), 0.004)  # a duplicate
+    state = _cycle(core, 0.005)
+    assert _offset(state) == (10.0, 0.0) and state.command_seq == 3
+    assert core.rejects.counts == {"follower_command:out_of_order": 2}
+
+
+def test_after_a_hold_a_restarted_gateway_numbering_from_one_is_followed() -> None:
+    core = _core()
+    core.on_command(_command(50, 0.0), 0.001)
+    _cycle(core, 0.001 + WATCHDOG_S + 0.01)  # the gateway died: hold
+    core.on_command(_command(1, 0.0), 1.0)
+    assert _cycle(core, 1.001).command_seq == 1 and not core.rejects.counts

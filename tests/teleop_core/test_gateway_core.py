@@ -5,6 +5,7 @@ from __future__ import annotations
 import heapq
 import math
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -338,3 +339,33 @@ def test_policy_sees_the_filtered_rtt_on_status() -> None:
     assert seen[0] == (0, None)
     assert seen[-1] == (0, pytest.approx(FORWARD_S + BACK_S))
     assert status.scale == 0.2 and core.scaler.scale == 0.2
+
+
+def test_echoes_stamped_before_this_gateway_started_are_ignored() -> None:
+    # a restarted gateway hears the follower still echoing the previous gateway's stamps
+    core = GatewayCore(
+        sender="gw",
+        forward=DelayLine(FixedDelay(0.0)),
+        back=DelayLine(FixedDelay(0.0)),
+        policy=FixedScale(1.0),
+        now_s=50.0,
+    )
+    stale = FollowerCommand(
+        sender="old-gw", seq=9, t_s=40.0, position=HOME, engaged=True, scale=1.0,
+        leader="lead", leader_seq=9, leader_t_s=5000.0, gateway_t_s=40.0,
+    )  # fmt: skip
+    state = _state(1, HOME, stale)
+    core.on_state(state, encode(state), 50.1)
+    core.release(50.1)
+    assert core.rtt.last_s is None
+
+
+def test_an_impossible_echo_is_skipped_and_the_gateway_keeps_going() -> None:
+    core = _core(forward_s=0.0, back_s=0.0)
+    core.on_sample(_sample(1, 0.0), 1.0)
+    (command,), _ = core.release(1.0)
+    # a follower state claiming it held the echo for 100 s: passes decoding, cannot be a round trip
+    state = msgspec.structs.replace(_state(1, HOME, command), t_s=1000.0, applied_t_s=900.0)
+    core.on_state(state, encode(state), 1.2)
+    _, feedback = core.release(1.2)
+    assert feedback == [encode(state)] and core.rtt.last_s is None and core.rtt.skipped == 1

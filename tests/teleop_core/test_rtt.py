@@ -48,12 +48,17 @@ def test_zero_rtt_is_allowed() -> None:
 @pytest.mark.parametrize(
     ("sent_s", "now_s"), [(1.0, 0.999), (0.0, math.nan), (math.inf, 1.0), (-math.inf, 1.0)]
 )
-def test_rejects_echoes_from_the_future_and_non_finite(sent_s: float, now_s: float) -> None:
+def test_skips_echoes_from_the_future_and_non_finite(sent_s: float, now_s: float) -> None:
     rtt = RttFilter()
     rtt.add(sent_s=0.0, now_s=0.1)
-    with pytest.raises(ValueError, match="echo"):
-        rtt.add(sent_s=sent_s, now_s=now_s)
+    assert rtt.add(sent_s=sent_s, now_s=now_s) is None
     assert rtt.filtered_s == pytest.approx(0.1) and rtt.last_s == pytest.approx(0.1)
+    assert rtt.skipped == 1
+
+
+def test_a_hold_longer_than_the_round_trip_is_skipped_not_raised() -> None:
+    rtt = RttFilter()
+    assert rtt.add(sent_s=1.0, now_s=1.2, held_s=5.0) is None and rtt.filtered_s is None
 
 
 @pytest.mark.parametrize("bad", [0.0, -1.0, math.nan])
