@@ -4,9 +4,16 @@ from __future__ import annotations
 
 import argparse
 import logging
+import threading
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from teleop_core.cli import UserError
+
+if TYPE_CHECKING:  # the roles import zenoh and numpy: only when a subcommand runs, not for --help
+    from teleop_core.bus import Bus, BusConfig
+    from teleop_core.roles.gateway import GatewayConfig
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +62,7 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def bus_config(args: argparse.Namespace, *, mode: str | None = None):  # -> BusConfig
+def bus_config(args: argparse.Namespace, *, mode: str | None = None) -> BusConfig:
     from teleop_core.bus import BusConfig
 
     try:
@@ -257,7 +264,7 @@ def register(
     return registry
 
 
-def _run_role(args: argparse.Namespace, role: str, run) -> int:
+def _run_role(args: argparse.Namespace, role: str, run: Callable[[Bus, threading.Event], object]) -> int:
     from teleop_core.bus import open_bus
     from teleop_core.clock import stop_on_signals
 
@@ -292,7 +299,7 @@ def _leader(args: argparse.Namespace) -> int:
         device.close()
 
 
-def gateway_config(args: argparse.Namespace):  # -> GatewayConfig
+def gateway_config(args: argparse.Namespace) -> GatewayConfig:
     from teleop_core.delay_line import FixedDelay, JitterDelay, TraceDelay
     from teleop_core.roles.gateway import GatewayConfig
     from teleop_core.scaling import FixedScale, ScheduleScale
