@@ -391,8 +391,12 @@ def _plugins(args: argparse.Namespace) -> int:
 
 
 def _demo(args: argparse.Namespace) -> int:
+    from teleop_core import plugins
     from teleop_core.demo import DemoConfig, run_demo
 
+    if args.follower not in plugins.installed(plugins.FOLLOWERS):
+        followers = ", ".join(plugins.installed(plugins.FOLLOWERS))
+        raise UserError(f"unknown follower {args.follower!r}; installed: {followers}")
     try:
         config = DemoConfig(
             delay_s=args.delay,

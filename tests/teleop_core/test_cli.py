@@ -112,6 +112,7 @@ def test_bad_toml_is_one_line_and_exit_2(
         (["leader", "--device", "scripted", "-o", "path=/nonexistent.csv"], "/nonexistent.csv: cannot read"),
         (["leader", "--mode", "client"], "client mode needs --connect"),
         (["demo", "--trials", "0"], "--trials must be"),
+        (["demo", "--follower", "nope"], "unknown follower 'nope'; installed: cursor2d"),
         (["gateway", "--config", "/nonexistent.toml"], "cannot read config /nonexistent.toml"),
     ],
 )
