@@ -14,7 +14,7 @@ class ScriptedConfig:
 
     path: Path = Path("trajectory.csv")
     rate_hz: float = 250.0
-    loop: bool = False  # start again at the end instead of finishing
+    loop: bool = False  # start again at the end instead of finishing (make the last row the first: no jump)
 
     def __post_init__(self) -> None:
         if not 1 <= self.rate_hz <= 5000:
