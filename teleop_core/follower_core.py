@@ -42,9 +42,8 @@ class FollowerCore:
         backend.reset(now_s)
         self.holding = True  # until the first command
         self._offset = np.zeros(3)
-        self._position = np.array(backend.state().position, dtype=float)
+        self._position = np.array(backend.state().position, dtype=float)  # where it was last sent
         self._last: FollowerCommand | None = None
-        self._applied: Setpoint | None = None
         self._applied_s: float | None = None
         self._limited = False
         self.commands_applied = 0
@@ -64,6 +63,8 @@ class FollowerCore:
             return
         target = np.asarray(command.position, dtype=float)
         if self.holding:
+            # re-base on where the backend measures itself now, not on where it was last sent
+            self._position = np.array(self.backend.state().position, dtype=float)
             self._offset = self._position - target
             self.holding = False
             if self._last is not None:
@@ -79,7 +80,7 @@ class FollowerCore:
             if norm > allowed:
                 target = self._position + step * (allowed / norm)
                 self._limited = True
-        self._applied = self.backend.apply(
+        applied = self.backend.apply(
             Setpoint(
                 position=(float(target[0]), float(target[1]), float(target[2])),
                 orientation=command.orientation,
@@ -90,7 +91,7 @@ class FollowerCore:
             ),
             now_s,
         )
-        self._position = np.array(self._applied.position, dtype=float)
+        self._position = np.array(applied.position, dtype=float)
         self._last = command
         self._applied_s = now_s
         self.commands_applied += 1
@@ -103,7 +104,6 @@ class FollowerCore:
     def state(self, now_s: float) -> FollowerState:
         """The follower's state now, with the echo of the last command it applied."""
         state = self.backend.state()
-        self._position = np.array(state.position, dtype=float)
         self._seq["state"] += 1
         last = self._last
         flags = state.flags + (("speed_limited",) if self._limited else ())
