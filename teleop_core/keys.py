@@ -12,11 +12,13 @@ from __future__ import annotations
 import re
 
 ROOT = "telescale"
-_SEGMENT = re.compile(r"^[a-z0-9_-]{1,64}$")
+# the lookahead: Python's "$" also matches before a trailing newline; JSON Schema has no "\Z"
+SEGMENT_PATTERN = r"^[a-z0-9_-]{1,64}(?!\n)$"
+_SEGMENT = re.compile(SEGMENT_PATTERN)
 
 
 def check_segment(value: str, what: str) -> str:
-    if not _SEGMENT.fullmatch(value):  # match() would let "$" accept a trailing newline
+    if not _SEGMENT.match(value):
         raise ValueError(f"{what} must be 1-64 characters of [a-z0-9_-], got {value!r}")
     return value
 

@@ -18,8 +18,10 @@ from typing import Annotated, Any, Literal, TypeVar
 import msgspec
 from msgspec import Meta, Struct
 
+from teleop_core import keys
+
 MAX_COORD = 1e6  # px or m; far outside any workspace, but finite
-Id = Annotated[str, Meta(pattern=r"^[a-z0-9_-]{1,64}(?!\n)$")]  # the lookahead: Python's $ accepts "a\n"
+Id = Annotated[str, Meta(pattern=keys.SEGMENT_PATTERN)]  # ids are key segments
 Seq = Annotated[int, Meta(ge=0)]
 TimeS = Annotated[float, Meta(ge=0.0, le=1e10)]
 DurationS = Annotated[float, Meta(ge=0.0, le=3600.0)]
