@@ -32,7 +32,9 @@ class BackendState:
     orientation: tuple[float, float, float, float] | None = None
     grip: float = 0.0
     task: TaskView | None = None
-    flags: tuple[str, ...] = ()
+    joint_positions: tuple[float, ...] = ()
+    contact_force_n: tuple[float, float, float] | None = None
+    flags: tuple[str, ...] = ()  # conditions the operator should know of, e.g. "clamped"
 
 
 @dataclass(frozen=True)

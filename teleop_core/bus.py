@@ -13,11 +13,11 @@ import json
 import logging
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import zenoh
 
@@ -118,9 +118,45 @@ class Bus:
         callback = zenoh.handlers.Callback(on_sample, indirect=False)
         self._handles.append(self.session.declare_subscriber(key, callback))
 
+    def serve_config(self, role: str, process_id: str, description: Mapping[str, Any]) -> None:
+        """Answer queries on ``keys.config`` with this process's configuration, as JSON."""
+        key = keys.config(self.config.session, role, process_id)
+        payload = json.dumps(description, default=str, sort_keys=True).encode()
+        self._handles.append(self.session.declare_queryable(key, lambda query: query.reply(key, payload)))
+
+    def query_configs(self, timeout_s: float = 1.0) -> dict[str, dict[str, Any]]:
+        """The configurations of the processes on the bus now, by ``<role>/<id>``."""
+        prefix = keys.config_any(self.config.session).removesuffix("**")
+        found = {}
+        for reply in self.session.get(keys.config_any(self.config.session), timeout=timeout_s):
+            if reply.ok is not None:
+                try:
+                    found[str(reply.ok.key_expr).removeprefix(prefix)] = json.loads(
+                        reply.ok.payload.to_bytes()
+                    )
+                except ValueError:
+                    log.warning("ignoring a configuration that is not JSON on %s", reply.ok.key_expr)
+        return found
+
     def declare_alive(self, role: str, process_id: str) -> None:
         self._handles.append(
             self.session.liveliness().declare_token(keys.alive(self.config.session, role, process_id))
+        )
+
+    def on_alive(self, handler: Callable[[str, bool], None]) -> None:
+        """Call ``handler("<role>/<id>", appeared)`` on a Zenoh thread as liveliness tokens come and go.
+
+        The tokens alive when this is declared are reported first, as appeared.
+        """
+        prefix = keys.alive_any(self.config.session).removesuffix("**")
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            handler(str(sample.key_expr).removeprefix(prefix), sample.kind == zenoh.SampleKind.PUT)
+
+        self._handles.append(
+            self.session.liveliness().declare_subscriber(
+                keys.alive_any(self.config.session), on_sample, history=True
+            )
         )
 
     def alive(self, timeout_s: float = 1.0) -> set[str]:

@@ -125,6 +125,9 @@ class FollowerCore:
             gateway_t_s=last.gateway_t_s if last else None,
             applied_t_s=self._applied_s,
             task=state.task,
+            rebase_offset=(float(self._offset[0]), float(self._offset[1]), float(self._offset[2])),
+            joint_positions=state.joint_positions,
+            contact_force_n=state.contact_force_n,
             flags=flags,
         )
 

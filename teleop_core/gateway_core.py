@@ -10,6 +10,8 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 
+import numpy as np
+
 from teleop_core.delay_line import DelayLine
 from teleop_core.messages import FollowerCommand, FollowerState, GatewayStatus, LeaderSample, TaskEvent
 from teleop_core.rejects import RejectCounter
@@ -37,6 +39,7 @@ class GatewayCore:
         forward: DelayLine[LeaderSample],
         back: DelayLine[Feedback],
         policy: ScalePolicy,
+        frame_rotation: np.ndarray | None = None,
         now_s: float,
     ) -> None:
         self.sender = sender
@@ -46,7 +49,9 @@ class GatewayCore:
         self.rejects = RejectCounter(f"gateway {sender}")
         self.rtt = RttFilter()
         self.trial = 0
-        self.scaler = MotionScaler(policy.scale_for(trial=0, rtt_s=None, now_s=now_s))
+        self.scaler = MotionScaler(
+            policy.scale_for(trial=0, rtt_s=None, now_s=now_s), frame_rotation=frame_rotation
+        )
         self._seq = {"command": 0, "status": 0}
         self._follower_known = False
         self._last_sample: LeaderSample | None = None
@@ -72,7 +77,7 @@ class GatewayCore:
             if self.forwarded == 0:
                 # start following from where the follower is, so its first command does not move it;
                 # once commands went out, a restart would jump the follower, which re-bases on them
-                self.scaler.restart(state.position)
+                self.scaler.restart(state.position, state.orientation)
                 log.info("following %s from %s", state.sender, tuple(round(c, 4) for c in state.position))
         return self.back.push(Feedback(state, payload), now_s)
 
@@ -108,14 +113,16 @@ class GatewayCore:
 
     def _command(self, sample: LeaderSample, arrived_s: float, now_s: float) -> FollowerCommand:
         self._last_sample = sample
-        position = self.scaler.update(sample.position, clutch=sample.clutch)
+        position = self.scaler.update(
+            sample.position, clutch=sample.clutch, leader_orientation=sample.orientation
+        )
         self._seq["command"] += 1
         return FollowerCommand(
             sender=self.sender,
             seq=self._seq["command"],
             t_s=now_s,
             position=(float(position[0]), float(position[1]), float(position[2])),
-            orientation=sample.orientation,
+            orientation=self.scaler.orientation,
             grip=sample.grip,
             clicks=sample.clicks,
             engaged=not sample.clutch,

@@ -2,7 +2,8 @@
 
 Form: ``telescale/<session>/<role>/<id>/<topic>`` for leaders and followers, and
 ``telescale/<session>/gateway/status`` and ``…/task/events`` for the one gateway and task of a
-session (a second pair runs in its own session). Segments are lowercase ``[a-z0-9_-]``, validated
+session (a second pair runs in its own session); ``…/config/<role>/<id>`` (queryables) and
+``…/alive/<role>/<id>`` (liveliness tokens) for every process. Segments are lowercase ``[a-z0-9_-]``, validated
 here, so a typo in a session or device id fails at start-up, not as silence on the bus.
 Wildcards appear only in the subscription helpers (``*_any``, ``session_all``).
 """
@@ -43,12 +44,25 @@ def follower_state(session: str, follower_id: str) -> str:
     return _key(session, "follower", check_segment(follower_id, "follower id"), "state")
 
 
+def follower_camera(session: str, follower_id: str) -> str:
+    return _key(session, "follower", check_segment(follower_id, "follower id"), "camera")
+
+
 def gateway_status(session: str) -> str:
     return _key(session, "gateway", "status")
 
 
 def task_events(session: str) -> str:
     return _key(session, "task", "events")
+
+
+def config(session: str, role: str, process_id: str) -> str:
+    """Where a process answers queries for its configuration (the recorder stores it as metadata)."""
+    return _key(session, "config", check_segment(role, "role"), check_segment(process_id, "process id"))
+
+
+def config_any(session: str) -> str:
+    return _key(session, "config", "**")
 
 
 def alive(session: str, role: str, process_id: str) -> str:

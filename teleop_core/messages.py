@@ -107,6 +107,9 @@ class FollowerState(Message, kw_only=True):
     gateway_t_s: TimeS | None = None
     applied_t_s: TimeS | None = None  # follower clock when that command was applied
     task: TaskView | None = None
+    rebase_offset: Vec3 = (0.0, 0.0, 0.0)  # added to every command since the last resume from a hold
+    joint_positions: tuple[Coord, ...] = ()  # measured joint state (rad, m), for backends with joints
+    contact_force_n: Vec3 | None = None  # net contact force on the task surface, N
     flags: tuple[str, ...] = ()
 
 
@@ -129,6 +132,16 @@ class GatewayStatus(Message, kw_only=True):
     rejected: dict[str, Seq]
 
 
+class CameraImage(Message, kw_only=True):
+    """One compressed camera frame (the fields of Foxglove's ``CompressedImage``; ``data`` is base64)."""
+
+    camera: Id
+    format: Literal["jpeg", "png"]
+    width: Annotated[int, Meta(ge=1, le=8192)]
+    height: Annotated[int, Meta(ge=1, le=8192)]
+    data: bytes
+
+
 TaskEventKind = Literal["trial_start", "click", "trial_end", "task_done"]
 
 
@@ -149,13 +162,16 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     FollowerState,
     GatewayStatus,
     TaskEvent,
+    CameraImage,
 )
 
 _encoder = msgspec.json.Encoder()
 _BOUND = re.compile(r"Expected `\w+` [<>]=? ")  # msgspec's wording for a violated ge/gt/le/lt
 # One decoder for the union of all types: unlike a decoder of a single tagged type, it insists on the
 # ``type`` tag, so an untagged payload cannot pass for the expected type.
-_decoder = msgspec.json.Decoder(LeaderSample | FollowerCommand | FollowerState | GatewayStatus | TaskEvent)
+_decoder = msgspec.json.Decoder(
+    LeaderSample | FollowerCommand | FollowerState | GatewayStatus | TaskEvent | CameraImage
+)
 
 
 class MessageError(ValueError):
@@ -197,3 +213,30 @@ def _validation_kind(detail: str) -> str:
 
 def json_schema(message_type: type[Message]) -> dict[str, Any]:
     return msgspec.json.schema(message_type)
+
+
+# The one map from a key to the type of the messages on it: (role, topic) for the per-device keys
+# telescale/<session>/<role>/<id>/<topic>, (role, topic) for the per-session ones telescale/<session>/<role>/<topic>.
+_DEVICE_TOPICS: dict[tuple[str, str], type[Message]] = {
+    ("leader", "sample"): LeaderSample,
+    ("leader", "feedback"): FollowerState,
+    ("follower", "command"): FollowerCommand,
+    ("follower", "state"): FollowerState,
+    ("follower", "camera"): CameraImage,
+}
+_SESSION_TOPICS: dict[tuple[str, str], type[Message]] = {
+    ("gateway", "status"): GatewayStatus,
+    ("task", "events"): TaskEvent,
+}
+
+
+def message_type_for_key(key: str) -> type[Message] | None:
+    """The type of the messages published on ``key``, or None for a key Telescale does not define."""
+    parts = key.split("/")
+    if parts[0] != keys.ROOT:
+        return None
+    if len(parts) == 5:
+        return _DEVICE_TOPICS.get((parts[2], parts[4]))
+    if len(parts) == 4:
+        return _SESSION_TOPICS.get((parts[2], parts[3]))
+    return None

@@ -4,6 +4,7 @@ The follower moves ``scale`` times the leader's relative motion:
 ``x_cmd = x_anchor + s·(x_leader − x_leader_anchor)``. Both anchors are re-taken whenever the
 clutch is released and whenever the scale changes, so neither ever makes the follower jump; while
 the clutch is held the command stays where it was and the operator can reposition the hand.
+Orientation is absolute, not scaled (see ``MotionScaler``).
 """
 
 from __future__ import annotations
@@ -15,6 +16,8 @@ from typing import Protocol
 
 import numpy as np
 
+from teleop_core.rotations import matrix_to_quat, quat_to_matrix
+
 
 def check_scale(scale: float) -> float:
     if not (math.isfinite(scale) and 0.0 < scale <= 10.0):
@@ -22,13 +25,34 @@ def check_scale(scale: float) -> float:
     return float(scale)
 
 
+Quat = tuple[float, float, float, float]
+
+
 class MotionScaler:
-    def __init__(self, scale: float, *, start_position: Sequence[float] = (0.0, 0.0, 0.0)) -> None:
+    """Scaled relative translation, absolute orientation with an alignment offset, and the clutch.
+
+    ``frame_rotation`` turns the leader's frame into the follower's (a leader device mounted turned
+    relative to the follower's base). Orientation follows the dVRK: on engaging, the offset
+    ``(R·R_leader0)ᵀ·R_follower0`` is captured, and from then on the command is
+    ``R·R_leader·offset``, so engaging never turns the follower; it is not scaled.
+    """
+
+    def __init__(
+        self,
+        scale: float,
+        *,
+        start_position: Sequence[float] = (0.0, 0.0, 0.0),
+        start_orientation: Quat | None = None,
+        frame_rotation: np.ndarray | None = None,
+    ) -> None:
         self._scale = check_scale(scale)
+        self._frame = np.eye(3) if frame_rotation is None else _checked_rotation(frame_rotation)
         self._command = np.array(start_position, dtype=float)
+        self._orientation = None if start_orientation is None else quat_to_matrix(start_orientation)
+        self._alignment: np.ndarray | None = None  # None: capture at the next engaged oriented sample
         self._anchor = self._command.copy()
         self._leader_anchor: np.ndarray | None = None  # None: re-anchor at the next engaged sample
-        self._last_leader = np.zeros(3)  # the last engaged leader sample
+        self._last_leader = np.zeros(3)  # the last engaged leader sample, in the follower's frame
 
     @property
     def scale(self) -> float:
@@ -37,6 +61,11 @@ class MotionScaler:
     @property
     def command(self) -> np.ndarray:
         return self._command.copy()
+
+    @property
+    def orientation(self) -> Quat | None:
+        """The commanded orientation (w, x, y, z), or None while no leader orientation was seen."""
+        return None if self._orientation is None else matrix_to_quat(self._orientation)
 
     def set_scale(self, scale: float) -> None:
         scale = check_scale(scale)
@@ -47,23 +76,46 @@ class MotionScaler:
                 self._anchor = self._command.copy()
                 self._leader_anchor = self._last_leader.copy()
 
-    def restart(self, start_position: Sequence[float]) -> None:
-        """Follow from ``start_position`` (e.g. the follower's measured position) from now on."""
+    def restart(self, start_position: Sequence[float], start_orientation: Quat | None = None) -> None:
+        """Follow from this pose (e.g. the follower's measured one) from now on."""
         self._command = np.array(start_position, dtype=float)
+        self._orientation = None if start_orientation is None else quat_to_matrix(start_orientation)
         self._leader_anchor = None
+        self._alignment = None
 
-    def update(self, leader_position: Sequence[float], *, clutch: bool) -> np.ndarray:
-        """The command for one (delayed) leader sample; ``clutch`` True means disengaged."""
+    def update(
+        self, leader_position: Sequence[float], *, clutch: bool, leader_orientation: Quat | None = None
+    ) -> np.ndarray:
+        """The commanded position for one (delayed) leader sample; ``clutch`` True means disengaged.
+
+        The commanded orientation is then in ``orientation``.
+        """
         if clutch:
             self._leader_anchor = None
+            self._alignment = None
             return self._command.copy()
-        leader = np.asarray(leader_position, dtype=float)
+        leader = self._frame @ np.asarray(leader_position, dtype=float)
         if self._leader_anchor is None:
             self._leader_anchor = leader.copy()
             self._anchor = self._command.copy()
         self._command = self._anchor + self._scale * (leader - self._leader_anchor)
-        self._last_leader = leader.copy()
+        self._last_leader = leader
+        if leader_orientation is not None:
+            rotation = self._frame @ quat_to_matrix(leader_orientation)
+            if self._alignment is None:
+                held = rotation if self._orientation is None else self._orientation
+                self._alignment = rotation.T @ held
+            self._orientation = rotation @ self._alignment
         return self._command.copy()
+
+
+def _checked_rotation(matrix: np.ndarray) -> np.ndarray:
+    rotation = np.asarray(matrix, dtype=float)
+    if rotation.shape != (3, 3) or not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-6):
+        raise ValueError(f"frame_rotation must be a 3×3 rotation matrix, got {rotation.tolist()}")
+    if np.linalg.det(rotation) < 0:
+        raise ValueError("frame_rotation must be a proper rotation (det +1), not a reflection")
+    return rotation
 
 
 class ScalePolicy(Protocol):

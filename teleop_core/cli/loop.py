@@ -3,15 +3,17 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import threading
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from teleop_core.cli import UserError
 
 if TYPE_CHECKING:  # the roles import zenoh and numpy: only when a subcommand runs, not for --help
+    from robots.base import FollowerBackend, LeaderDevice
     from teleop_core.bus import Bus, BusConfig
     from teleop_core.roles.gateway import GatewayConfig
 
@@ -180,6 +182,13 @@ def register(
     p.add_argument("--follower-id", default="follower", help="follower to relay to (default: follower)")
     p.add_argument("--status-hz", type=float, default=10.0, help="status rate (default: 10)")
     p.add_argument("--seed", type=int, help="seed for jitter and loss draws (default: random)")
+    p.add_argument(
+        "--frame-rotation",
+        default="1,0,0,0",
+        metavar="W,X,Y,Z|rpy:R,P,Y",
+        help="rotation from the leader's frame to the follower's: a unit quaternion or roll,pitch,yaw "
+        "in degrees (default: identity)",
+    )
     add_bus_arguments(p)
     p.set_defaults(handler=_gateway)
     registry["gateway"] = p
@@ -264,7 +273,22 @@ def register(
     return registry
 
 
-def _run_role(args: argparse.Namespace, role: str, run: Callable[[Bus, threading.Event], object]) -> int:
+def describe(config: Any, plugin: FollowerBackend | LeaderDevice | None = None) -> dict[str, Any]:
+    """A role's configuration as JSON-able data, with its plug-in's full config (defaults included)."""
+    description: dict[str, Any] = {"config": dataclasses.asdict(config)}
+    if plugin is not None:
+        description["plugin"] = {"name": plugin.name, "config": dataclasses.asdict(plugin.config)}
+    return description
+
+
+def _run_role(
+    args: argparse.Namespace,
+    role: str,
+    run: Callable[[Bus, threading.Event], object],
+    *,
+    process_id: str,
+    description: dict[str, Any],
+) -> int:
     from teleop_core.bus import open_bus
     from teleop_core.clock import stop_on_signals
 
@@ -272,6 +296,7 @@ def _run_role(args: argparse.Namespace, role: str, run: Callable[[Bus, threading
     config = bus_config(args, mode="router" if role == "router" else None)
     try:
         with open_bus(config, stop=stop) as bus:
+            bus.serve_config(role, process_id, {"role": role, **description})
             run(bus, stop)
     except ConnectionError as exc:
         raise UserError(str(exc)) from None
@@ -294,7 +319,13 @@ def _leader(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise UserError(str(exc)) from None
     try:
-        return _run_role(args, "leader", lambda bus, stop: run_leader(config, bus, device, stop))
+        return _run_role(
+            args,
+            "leader",
+            lambda bus, stop: run_leader(config, bus, device, stop),
+            process_id=config.leader_id,
+            description=describe(config, device),
+        )
     finally:
         device.close()
 
@@ -302,6 +333,7 @@ def _leader(args: argparse.Namespace) -> int:
 def gateway_config(args: argparse.Namespace) -> GatewayConfig:
     from teleop_core.delay_line import FixedDelay, JitterDelay, TraceDelay
     from teleop_core.roles.gateway import GatewayConfig
+    from teleop_core.rotations import matrix_to_quat, parse_rotation
     from teleop_core.scaling import FixedScale, ScheduleScale
 
     def one_way(value: float | None):
@@ -330,6 +362,7 @@ def gateway_config(args: argparse.Namespace) -> GatewayConfig:
             policy=policy,
             status_hz=args.status_hz,
             seed=args.seed,
+            frame_rotation=matrix_to_quat(parse_rotation(args.frame_rotation)),
         )
     except ValueError as exc:
         raise UserError(str(exc)) from None
@@ -339,7 +372,13 @@ def _gateway(args: argparse.Namespace) -> int:
     from teleop_core.roles.gateway import run_gateway
 
     config = gateway_config(args)
-    return _run_role(args, "gateway", lambda bus, stop: run_gateway(config, bus, stop))
+    return _run_role(
+        args,
+        "gateway",
+        lambda bus, stop: run_gateway(config, bus, stop),
+        process_id=config.gateway_id,
+        description=describe(config),
+    )
 
 
 def _follower(args: argparse.Namespace) -> int:
@@ -362,7 +401,13 @@ def _follower(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise UserError(str(exc)) from None
     try:
-        return _run_role(args, "follower", lambda bus, stop: run_follower(config, bus, backend, stop))
+        return _run_role(
+            args,
+            "follower",
+            lambda bus, stop: run_follower(config, bus, backend, stop),
+            process_id=config.follower_id,
+            description=describe(config, backend),
+        )
     finally:
         backend.close()
 
@@ -370,12 +415,10 @@ def _follower(args: argparse.Namespace) -> int:
 def _router(args: argparse.Namespace) -> int:
     from teleop_core.roles.router import run_router
 
-    return _run_role(args, "router", run_router)
+    return _run_role(args, "router", run_router, process_id="router", description={})
 
 
 def _plugins(args: argparse.Namespace) -> int:
-    import dataclasses
-
     from teleop_core import plugins
 
     for group, title in (

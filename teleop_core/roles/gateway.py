@@ -23,6 +23,7 @@ from teleop_core.clock import Clock, Deadlines, monotonic
 from teleop_core.delay_line import DelayLine, DelayModel, FixedDelay
 from teleop_core.gateway_core import GatewayCore
 from teleop_core.messages import FollowerState, LeaderSample, TaskEvent
+from teleop_core.rotations import quat_to_matrix
 from teleop_core.scaling import FixedScale, ScalePolicy
 
 log = logging.getLogger(__name__)
@@ -40,6 +41,8 @@ class GatewayConfig:
     policy: ScalePolicy = field(default_factory=lambda: FixedScale(1.0))
     status_hz: float = 10.0
     seed: int | None = None
+    # leader frame -> follower frame, a unit quaternion (w, x, y, z); applied to motion and orientation
+    frame_rotation: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
         for value, what in (
@@ -54,6 +57,10 @@ class GatewayConfig:
             raise ValueError(f"seed must be ≥ 0, got {self.seed}")
         if not 0.1 <= self.status_hz <= 1000:
             raise ValueError(f"status_hz must be in [0.1, 1000], got {self.status_hz}")
+        if abs(math.fsum(c * c for c in self.frame_rotation) - 1.0) > 1e-6:
+            raise ValueError(
+                f"frame_rotation must be a unit quaternion (w, x, y, z), got {self.frame_rotation}"
+            )
 
 
 def run_gateway(config: GatewayConfig, bus: Bus, stop: threading.Event, clock: Clock = monotonic) -> None:
@@ -65,6 +72,7 @@ def run_gateway(config: GatewayConfig, bus: Bus, stop: threading.Event, clock: C
         forward=DelayLine(config.forward, loss=config.loss, origin_s=start_s, rng=rng),
         back=DelayLine(config.back, loss=config.loss, origin_s=start_s, rng=rng),
         policy=config.policy,
+        frame_rotation=quat_to_matrix(config.frame_rotation),
         now_s=start_s,
     )
     wake = threading.Condition()

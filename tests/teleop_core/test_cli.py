@@ -106,6 +106,7 @@ def test_bad_toml_is_one_line_and_exit_2(
         (["gateway", "--loss", "1.5"], "loss must be"),
         (["gateway", "--policy", "schedule", "--schedule", ""], "at least one scale"),
         (["gateway", "--session", "Bad/Name"], "session must be"),
+        (["gateway", "--frame-rotation", "rpy:90"], "a rotation is 'w,x,y,z'"),
         (["follower", "--backend", "nope"], "unknown follower 'nope'; installed: cursor2d"),
         (["follower", "-o", "trials=many"], "Cursor2DConfig.trials"),
         (["follower", "-o", "colour=red"], "has no option ['colour']"),

@@ -114,7 +114,10 @@ def test_watchdog_holds_and_resume_re_bases_without_a_jump() -> None:
     assert _offset(state) == (10.0, 0.0)
     assert state.command_seq == 50
     core.on_command(_command(51, 153.0, -2.0), 0.61)
-    assert _offset(_cycle(core, 0.61)) == pytest.approx((13.0, -2.0))
+    state = _cycle(core, 0.61)
+    assert _offset(state) == pytest.approx((13.0, -2.0))
+    # the state says what is added to the commands, so a viewer can line them up with the follower
+    assert state.rebase_offset == (-140.0, 0.0, 0.0)  # at +13 px while commanded +153 px
 
 
 def test_a_stall_without_ticks_still_ends_in_a_re_base() -> None:

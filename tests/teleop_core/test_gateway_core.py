@@ -20,6 +20,7 @@ from teleop_core.messages import (
     decode,
     encode,
 )
+from teleop_core.rotations import parse_rotation, quat_to_matrix
 from teleop_core.scaling import FixedScale, ScalePolicy, ScheduleScale
 
 FORWARD_S = 0.125
@@ -369,3 +370,37 @@ def test_an_impossible_echo_is_skipped_and_the_gateway_keeps_going() -> None:
     core.on_state(state, encode(state), 1.2)
     _, feedback = core.release(1.2)
     assert feedback == [encode(state)] and core.rtt.last_s is None and core.rtt.skipped == 1
+
+
+def test_commands_carry_the_aligned_orientation_in_the_follower_frame() -> None:
+    # a PSM-like follower pointing down, a leader held level and mounted a quarter turn about z
+    follower_down = (0.0, 1.0, 0.0, 0.0)  # half turn about x
+    core = GatewayCore(
+        sender="gw",
+        forward=DelayLine(FixedDelay(0.0)),
+        back=DelayLine(FixedDelay(0.0)),
+        policy=FixedScale(0.2),
+        frame_rotation=parse_rotation("rpy:0,0,90"),
+        now_s=0.0,
+    )
+    state = msgspec.structs.replace(_state(0, (0.0, 0.0, -0.15), None), orientation=follower_down)
+    core.on_state(state, encode(state), 0.0)
+    level = (1.0, 0.0, 0.0, 0.0)
+    tilted = (math.cos(0.15), math.sin(0.15), 0.0, 0.0)  # 0.3 rad about the leader's x
+    for seq, (x, orientation) in enumerate([(0.0, level), (0.1, tilted)], start=1):
+        sample = msgspec.structs.replace(_sample(seq, x), orientation=orientation)
+        core.on_sample(sample, now_s=seq * 0.01)
+    first, second = core.release(1.0)[0]
+    assert first.orientation == pytest.approx(follower_down, abs=1e-12)  # engaging does not turn it
+    assert first.position == pytest.approx((0.0, 0.0, -0.15))
+    # leader +x (0.1 m) is follower +y, scaled by 0.2; the 0.3 rad tilt is about the follower's y
+    assert second.position == pytest.approx((0.0, 0.02, -0.15), abs=1e-12)
+    expected = quat_to_matrix((math.cos(0.15), 0.0, math.sin(0.15), 0.0)) @ quat_to_matrix(follower_down)
+    np.testing.assert_allclose(quat_to_matrix(second.orientation), expected, atol=1e-12)
+
+
+def test_a_leader_without_orientation_commands_none() -> None:
+    core = _core()
+    _greet(core)
+    core.on_sample(_sample(1, 10.0), now_s=0.0)
+    assert core.release(1.0)[0][0].orientation is None

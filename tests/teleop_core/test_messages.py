@@ -10,6 +10,7 @@ import pytest
 
 from teleop_core.messages import (
     ALL_MESSAGES,
+    CameraImage,
     FollowerCommand,
     FollowerState,
     GatewayStatus,
@@ -67,6 +68,8 @@ EXAMPLES: dict[type[Message], Message] = {
             target_radius=20.0,
             clicks=13,
         ),
+        joint_positions=(0.1, -0.2, 0.12, 0.0, 0.3, -0.3),
+        contact_force_n=(0.0, 0.0, 1.5),
         flags=("clamped", "speed_limited"),
     ),
     GatewayStatus: GatewayStatus(
@@ -93,6 +96,9 @@ EXAMPLES: dict[type[Message], Message] = {
         targets=((1.0, 2.0, 0.0), (3.0, 4.0, 0.0)),
         position=(5.0, 6.0, 0.0),
         metrics={"throughput": 3.5, "clutches": 2.0},
+    ),
+    CameraImage: CameraImage(
+        **HEADER, camera="endoscope", format="jpeg", width=4, height=3, data=b"\xff\xd8\x00\xffjpeg"
     ),
 }
 

@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from teleop_core.rotations import matrix_to_quat, parse_rotation, quat_to_matrix
 from teleop_core.scaling import FixedScale, MotionScaler, ScheduleScale, check_scale
 
 
@@ -165,3 +166,86 @@ def test_schedule_scale_policy_one_per_trial_then_the_last() -> None:
 def test_schedule_validation(scales: tuple[float, ...], match: str) -> None:
     with pytest.raises(ValueError, match=match):
         ScheduleScale(scales)
+
+
+# --- orientation and the leader -> follower frame rotation ----------------------------------------
+
+
+def _quat(axis: tuple[float, float, float], angle_rad: float) -> tuple[float, float, float, float]:
+    axis_unit = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
+    half = angle_rad / 2
+    return (math.cos(half), *(float(c) * math.sin(half) for c in axis_unit))  # type: ignore[return-value]
+
+
+def _angle_between(a: tuple[float, ...] | None, b: tuple[float, ...]) -> float:
+    assert a is not None
+    return 2 * math.acos(min(1.0, abs(float(np.dot(a, b)))))
+
+
+def test_engaging_captures_the_alignment_so_the_follower_does_not_turn() -> None:
+    follower0 = _quat((0, 1, 0), 0.7)
+    scaler = MotionScaler(0.2, start_orientation=follower0)
+    scaler.update((0.0, 0.0, 0.0), clutch=False, leader_orientation=_quat((1, 0, 0), 1.2))
+    assert _angle_between(scaler.orientation, follower0) < 1e-12
+
+
+def test_orientation_is_absolute_and_unscaled_after_engaging() -> None:
+    follower0 = _quat((0, 0, 1), 0.3)
+    leader0 = _quat((1, 1, 0), 0.5)
+    scaler = MotionScaler(0.2, start_orientation=follower0)
+    scaler.update((0.0, 0.0, 0.0), clutch=False, leader_orientation=leader0)
+    # the leader turns by 0.4 rad about its own x: the follower turns by the same 0.4 rad (no scale)
+    turned = quat_to_matrix(leader0) @ quat_to_matrix(_quat((1, 0, 0), 0.4))
+    scaler.update((0.0, 0.0, 0.0), clutch=False, leader_orientation=matrix_to_quat(turned))
+    assert abs(_angle_between(scaler.orientation, follower0) - 0.4) < 1e-9
+    # the dVRK law: R_follower = R_leader · (R_leader0ᵀ · R_follower0)
+    expected = turned @ quat_to_matrix(leader0).T @ quat_to_matrix(follower0)
+    np.testing.assert_allclose(quat_to_matrix(scaler.orientation), expected, atol=1e-12)
+
+
+def test_clutch_holds_the_orientation_and_release_realigns_without_a_turn() -> None:
+    scaler = MotionScaler(1.0, start_orientation=(1.0, 0.0, 0.0, 0.0))
+    scaler.update((0.0, 0.0, 0.0), clutch=False, leader_orientation=(1.0, 0.0, 0.0, 0.0))
+    scaler.update((0.0, 0.0, 0.0), clutch=False, leader_orientation=_quat((0, 0, 1), 0.5))
+    held = scaler.orientation
+    # clutched, the operator turns the hand back: the follower stays where it was
+    scaler.update((0.0, 0.0, 0.0), clutch=True, leader_orientation=_quat((0, 0, 1), -0.8))
+    assert scaler.orientation == held
+    scaler.update((0.0, 0.0, 0.0), clutch=False, leader_orientation=_quat((0, 0, 1), -0.8))
+    assert _angle_between(scaler.orientation, held) < 1e-12  # no turn on release
+    scaler.update((0.0, 0.0, 0.0), clutch=False, leader_orientation=_quat((0, 0, 1), -0.7))
+    assert abs(_angle_between(scaler.orientation, held) - 0.1) < 1e-9
+
+
+def test_frame_rotation_turns_leader_motion_into_the_follower_frame() -> None:
+    quarter_turn_z = parse_rotation("rpy:0,0,90")
+    scaler = MotionScaler(0.5, frame_rotation=quarter_turn_z)
+    scaler.update((0.0, 0.0, 0.0), clutch=False)
+    # leader +x is follower +y under a quarter turn about z
+    np.testing.assert_allclose(scaler.update((0.1, 0.0, 0.0), clutch=False), (0.0, 0.05, 0.0), atol=1e-15)
+    np.testing.assert_allclose(scaler.update((0.1, 0.0, 0.2), clutch=False), (0.0, 0.05, 0.1), atol=1e-15)
+
+
+def test_frame_rotation_applies_to_orientation_increments() -> None:
+    frame = parse_rotation("rpy:0,0,90")
+    scaler = MotionScaler(1.0, start_orientation=(1.0, 0.0, 0.0, 0.0), frame_rotation=frame)
+    scaler.update((0.0, 0.0, 0.0), clutch=False, leader_orientation=(1.0, 0.0, 0.0, 0.0))
+    # a turn about the leader's x is a turn about the follower's y
+    scaler.update((0.0, 0.0, 0.0), clutch=False, leader_orientation=_quat((1, 0, 0), 0.3))
+    np.testing.assert_allclose(scaler.orientation, _quat((0, 1, 0), 0.3), atol=1e-12)
+
+
+def test_no_leader_orientation_means_no_commanded_orientation() -> None:
+    scaler = MotionScaler(1.0)
+    scaler.update((1.0, 2.0, 0.0), clutch=False)
+    assert scaler.orientation is None
+
+
+@pytest.mark.parametrize(
+    "matrix",
+    [np.diag([1.0, 1.0, -1.0]), np.ones((3, 3)), np.eye(2)],
+    ids=["reflection", "not-orthogonal", "wrong-shape"],
+)
+def test_frame_rotation_must_be_a_rotation(matrix: np.ndarray) -> None:
+    with pytest.raises(ValueError, match="frame_rotation"):
+        MotionScaler(1.0, frame_rotation=matrix)
