@@ -96,6 +96,19 @@ class RunConfig:
     state_rate_hz: float
 
 
+@dataclass(frozen=True)
+class ExtraProcess:
+    """A ``telescale`` process run beside the loop (e.g. the live viewer), with the roles' bus flags.
+
+    Started before the roles; the window starts once its liveliness token ``alive`` is up too. Its
+    CPU is reported under ``name`` and not counted in the loop's total.
+    """
+
+    name: str
+    args: tuple[str, ...]
+    alive: str  # <role>/<id>
+
+
 def cpu_s(pid: int) -> float:
     """utime + stime of a process (all its threads), in seconds."""
     with open(f"/proc/{pid}/stat") as handle:
@@ -129,7 +142,9 @@ def _ms(values: np.ndarray) -> dict[str, float | int | None]:
     }
 
 
-def run_one(config: RunConfig, trajectory: Path, interrupted: threading.Event) -> dict:
+def run_one(
+    config: RunConfig, trajectory: Path, interrupted: threading.Event, extra: tuple[ExtraProcess, ...] = ()
+) -> dict:
     forward_s = config.rtt_delay_s / 2
     session = f"bench-{os.getpid()}-{int(config.rtt_delay_s * 1e3)}"
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
@@ -145,6 +160,8 @@ def run_one(config: RunConfig, trajectory: Path, interrupted: threading.Event) -
         bus.subscribe(keys.follower_command(session, "follower"), collect("command"))
         bus.subscribe(keys.follower_state(session, "follower"), collect("state"))
         bus.subscribe(keys.gateway_status(session), collect("status"))
+        for process in extra:
+            group.start(process.name, telescale_command(*process.args, *common))
         group.start(
             "follower",
             telescale_command(
@@ -167,7 +184,7 @@ def run_one(config: RunConfig, trajectory: Path, interrupted: threading.Event) -
                 *common,
             ),
         )
-        pids = {name: group.processes[name].pid for name in ROLES}
+        pids = {name: group.processes[name].pid for name in (*ROLES, *(p.name for p in extra))}
 
         def check(deadline_s: float | None = None, what: str = "") -> None:
             if interrupted.is_set():
@@ -178,7 +195,8 @@ def run_one(config: RunConfig, trajectory: Path, interrupted: threading.Event) -
             if deadline_s is not None and time.monotonic() > deadline_s:
                 raise RuntimeError(f"timed out waiting for {what}")
 
-        missing = bus.wait_alive({f"{r}/{r}" for r in ROLES}, timeout_s=30.0, stop=interrupted)
+        wanted = {f"{r}/{r}" for r in ROLES} | {p.alive for p in extra}
+        missing = bus.wait_alive(wanted, timeout_s=30.0, stop=interrupted)
         check()
         if missing:
             raise RuntimeError(f"not alive after 30 s: {sorted(missing)}")
@@ -207,7 +225,7 @@ def run_one(config: RunConfig, trajectory: Path, interrupted: threading.Event) -
         load_after = loadavg()
     # the processes are stopped here; decode and analyse
     window_s = t1 - t0
-    cpu = {name: (cpu1[name] - cpu0[name]) / window_s for name in ROLES}
+    cpu = {name: (cpu1[name] - cpu0[name]) / window_s for name in pids}
     cpu["total"] = sum(cpu[name] for name in ROLES)
     cpu["benchmark"] = (bench1 - bench0) / window_s
     return {

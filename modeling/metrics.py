@@ -1,10 +1,11 @@
-"""Fitts-task metrics of one 2-D trial, computed from its log.
+"""Fitts-task metrics of one 2-D or 3-D trial, computed from its log, and the force penalty.
 
 The definitions follow the MotionScaling study (Lim et al.) exactly, so the authors' published
 ``metric_df.csv`` values are reproduced; see ``shared/data/motionscaling/README.md``. A trial is a
 sequence of click rows: movement i runs from click i to click i + 1 and its goal is target i + 1.
 Its *segment* is the rows from click i up to, but excluding, click i + 1. Lengths are in the
-units of ``position`` (px for the 2-D task), times in s.
+units of ``position`` (px for the 2-D task, mm for the 3-D one), times in s; the same code serves
+both, and 2-D results are those of the published definitions to the last bit.
 """
 
 from __future__ import annotations
@@ -25,20 +26,20 @@ _EFFECTIVE_WIDTH_FACTOR = 4.133
 
 @dataclass(frozen=True)
 class TrialMetrics:
-    """One trial's metrics, named as the trials-table columns (lengths px, times s)."""
+    """One trial's metrics, named as the trials-table columns (lengths in the log's units, times s)."""
 
     movement_time_s: float  # mean movement time
     throughput: float  # effective (ISO 9241-9), bits/s
     throughput_nominal: float  # log2(D̄/W + 1) / movement_time_s, bits/s
-    osd: float  # mean overshoot distance per movement, px
-    target_error: float  # mean distance of the end click from the goal centre, px
-    total_error: float  # osd + target_error, px
+    osd: float  # mean overshoot distance per movement
+    target_error: float  # mean distance of the end click from the goal centre
+    total_error: float  # osd + target_error
     clutches: int  # engaged → disengaged transitions over the whole log
-    effective_width: float  # We, px
-    effective_distance: float  # De = mean movement distance, px
+    effective_width: float  # We
+    effective_distance: float  # De = mean movement distance
     effective_difficulty: float  # IDe = log2(De/We + 1), bits
     target_error_rate: float  # % of end clicks outside the target
-    movement_speed: float  # mean of distance / time per movement, px/s
+    movement_speed: float  # mean of distance / time per movement, length/s
     translation_efficiency: float  # mean of start-to-goal distance / path length
 
     def as_row(self) -> dict[str, float | int]:
@@ -57,9 +58,10 @@ def trial_metrics(
 ) -> TrialMetrics:
     """Metrics of one trial from its log of N rows and its K target centres.
 
-    ``time_s`` (N,) strictly increasing; ``position`` (N, 2); ``click`` (N,) bool, True on the rows
-    where a click took effect (at least 2); ``clutch`` (N,) bool, True = engaged; ``targets``
-    (K, 2) with K ≥ number of clicks, target k being the goal after click k − 1. ``simpson``
+    ``time_s`` (N,) strictly increasing; ``position`` (N, 2) or (N, 3); ``click`` (N,) bool, True on
+    the rows where a click took effect (at least 2); ``clutch`` (N,) bool, True = engaged;
+    ``targets`` (K, 2) or (K, 3) like ``position``, with K ≥ number of clicks, target k being the
+    goal after click k − 1; ``target_width`` in the units of ``position``. ``simpson``
     chooses how OSD is integrated over an even number of samples: ``"cartwright"`` (SciPy ≥ 1.11)
     or ``"avg"`` (older SciPy's ``even='avg'``); the published tables differ per user. With a
     single movement the end points have no spread, so We = 0 and IDe and throughput are inf; a
@@ -72,27 +74,29 @@ def trial_metrics(
     clicks = np.flatnonzero(click)
     start, end = clicks[:-1], clicks[1:]
     goals = targets[1 : clicks.size]
-    start_px, end_px = position[start], position[end]
+    start_point, end_point = position[start], position[end]
 
     movement_time_s = time_s[end] - time_s[start]
-    distance_px = np.linalg.norm(end_px - start_px, axis=1)
-    error_px = np.linalg.norm(end_px - goals, axis=1)
-    effective_width = _effective_width(start_px, end_px, goals)
-    effective_distance = float(distance_px.mean())
+    distance = np.linalg.norm(end_point - start_point, axis=1)
+    error = np.linalg.norm(end_point - goals, axis=1)
+    effective_width = _effective_width(start_point, end_point, goals)
+    effective_distance = float(distance.mean())
     with np.errstate(divide="ignore"):  # We = 0 (a single movement): IDe and throughput are inf
         effective_difficulty = float(np.log2(np.divide(effective_distance, effective_width) + 1.0))
     mean_time_s = float(movement_time_s.mean())
     nominal_distance = float(np.linalg.norm(np.diff(targets[: clicks.size], axis=0), axis=1).mean())
 
-    osd_px, efficiency = [], []
+    overshoots, efficiency = [], []
     for a, b, goal in zip(start, end, goals, strict=True):
         segment = slice(a, b)
-        osd_px.append(_overshoot(time_s[segment], np.linalg.norm(position[segment] - goal, axis=1), simpson))
-        path_px = np.linalg.norm(np.diff(position[segment], axis=0), axis=1).sum()
-        efficiency.append(np.linalg.norm(goal - position[a]) / path_px)
+        overshoots.append(
+            _overshoot(time_s[segment], np.linalg.norm(position[segment] - goal, axis=1), simpson)
+        )
+        path = np.linalg.norm(np.diff(position[segment], axis=0), axis=1).sum()
+        efficiency.append(np.linalg.norm(goal - position[a]) / path)
 
-    osd = float(np.mean(osd_px))
-    target_error = float(error_px.mean())
+    osd = float(np.mean(overshoots))
+    target_error = float(error.mean())
     return TrialMetrics(
         movement_time_s=mean_time_s,
         throughput=effective_difficulty / mean_time_s,
@@ -104,29 +108,63 @@ def trial_metrics(
         effective_width=effective_width,
         effective_distance=effective_distance,
         effective_difficulty=effective_difficulty,
-        target_error_rate=float(100.0 * np.mean(error_px > target_width / 2.0)),
-        movement_speed=float(np.mean(distance_px / movement_time_s)),
+        target_error_rate=float(100.0 * np.mean(error > target_width / 2.0)),
+        movement_speed=float(np.mean(distance / movement_time_s)),
         translation_efficiency=float(np.mean(efficiency)),
     )
 
 
-def _effective_width(start_px: np.ndarray, end_px: np.ndarray, goals: np.ndarray) -> float:
-    # End-point scatter in a frame centred on each goal, x' along the start → goal direction, so
-    # movements in different directions pool into one 2-D spread (population std, as published).
-    toward = goals - start_px
-    angle = np.arctan2(toward[:, 1], toward[:, 0])
-    dx, dy = (end_px - goals).T
-    along = np.cos(angle) * dx + np.sin(angle) * dy
-    across = -np.sin(angle) * dx + np.cos(angle) * dy
-    return float(_EFFECTIVE_WIDTH_FACTOR * np.sqrt(along.var() + across.var()))
+def force_penalty(time_s: np.ndarray, force_n: np.ndarray) -> float:
+    """Time-average of the contact force magnitude over a trial, N: ∫|F| dt / duration.
+
+    The paper's error metric of its physical task, from a force sensor under the board. ``time_s``
+    (N,) strictly increasing, N ≥ 2; ``force_n`` (N,) the magnitude at each time, ≥ 0. Integrated
+    with the trapezoid rule, not OSD's Simpson (which is kept there only to match the published
+    tables): contact forces jump on touch and release, where Simpson's parabolas over- and
+    undershoot, and on an irregular grid its weights can turn negative. Trapezoid weights are
+    positive, so a nonnegative force never averages below zero and a constant force averages to
+    itself on any grid.
+    """
+    time_s = _checked_time(time_s)
+    if time_s.size < 2:
+        raise ValueError(f"time_s: expected at least 2 rows (a trial spans time), got {time_s.size}")
+    force_n = _checked_float("force_n", force_n, (time_s.size,))
+    negative = np.flatnonzero(force_n < 0)
+    if negative.size:
+        raise ValueError(
+            f"force_n: expected magnitudes ≥ 0 N, got {force_n[negative[0]]} in row {negative[0]}"
+        )
+    return float(np.trapezoid(force_n, time_s) / (time_s[-1] - time_s[0]))
 
 
-def _overshoot(time_s: np.ndarray, distance_px: np.ndarray, rule: SimpsonRule) -> float:
+def _effective_width(start: np.ndarray, end: np.ndarray, goals: np.ndarray) -> float:
+    # End-point scatter in a frame centred on each goal, x' along the start → goal direction u, so
+    # movements in different directions pool into one spread (population std, as published). The
+    # rest of the deviation Δ is taken as u × Δ: in 2-D its z is the published y', in 3-D it is a
+    # vector tied to no fixed axis, so a planar trial gives its 2-D value in any orientation.
+    toward, deviation = _in_3d(goals - start), _in_3d(end - goals)
+    # u from its angles as the published script did, which keeps the 2-D values to the last bit
+    # (z = 0 gives elevation 0: cos 1 and sin 0 exactly)
+    azimuth = np.arctan2(toward[:, 1], toward[:, 0])
+    elevation = np.arctan2(toward[:, 2], np.hypot(toward[:, 0], toward[:, 1]))
+    horizontal = np.cos(elevation)
+    unit = np.column_stack((horizontal * np.cos(azimuth), horizontal * np.sin(azimuth), np.sin(elevation)))
+    along = (unit * deviation).sum(axis=1)
+    # one component at a time: var(axis=0) would sum in another order than the published 1-D var
+    across_variance = sum(component.var() for component in np.cross(unit, deviation).T)
+    return float(_EFFECTIVE_WIDTH_FACTOR * np.sqrt(along.var() + across_variance))
+
+
+def _in_3d(points: np.ndarray) -> np.ndarray:
+    return np.pad(points, ((0, 0), (0, 3 - points.shape[1])))
+
+
+def _overshoot(time_s: np.ndarray, distance: np.ndarray, rule: SimpsonRule) -> float:
     """∫ max(ṙ, 0) dt over one segment: the distance added away from the goal."""
     if time_s.size < 2:  # a segment of one sample spans no time
         return 0.0
     # fmax, not maximum: it also maps NaN to 0, as the published metric does
-    speed = np.fmax(np.gradient(distance_px, time_s), 0.0)
+    speed = np.fmax(np.gradient(distance, time_s), 0.0)
     return _simpson_avg(speed, time_s) if rule == "avg" else float(_simpson_cartwright(speed, x=time_s))
 
 
@@ -155,19 +193,27 @@ def _validated(
         raise ValueError(f"simpson must be one of {SIMPSON_RULES}, got {simpson!r}")
     if not (np.isfinite(target_width) and target_width > 0):
         raise ValueError(f"target_width must be a finite length > 0, got {target_width!r}")
-    time_s = np.asarray(time_s, dtype=float)
-    if time_s.ndim != 1:
-        raise ValueError(f"time_s: expected a 1-D array of the N row times, got shape {time_s.shape}")
+    time_s = _checked_time(time_s)
     rows = time_s.size
-    position = _checked_float("position", position, (rows, 2))
+    position = np.asarray(position, dtype=float)
+    if position.ndim != 2 or position.shape[0] != rows or position.shape[1] not in (2, 3):
+        raise ValueError(f"position: expected shape ({rows}, 2) or ({rows}, 3), got {position.shape}")
+    _check_finite("position", position)
     click = _checked_bool("click", click, rows)
     clutch = _checked_bool("clutch", clutch, rows)
     clicks = int(np.count_nonzero(click))
     if clicks < 2:
         raise ValueError(f"click: expected at least 2 click rows (one movement), got {clicks}")
-    targets = _checked_float("targets", targets, (None, 2))
+    targets = _checked_float("targets", targets, (None, position.shape[1]))
     if targets.shape[0] < clicks:
         raise ValueError(f"targets: expected at least {clicks} rows (one per click), got {targets.shape[0]}")
+    return time_s, position, click, clutch, targets
+
+
+def _checked_time(time_s: np.ndarray) -> np.ndarray:
+    time_s = np.asarray(time_s, dtype=float)
+    if time_s.ndim != 1:
+        raise ValueError(f"time_s: expected a 1-D array of the N row times, got shape {time_s.shape}")
     _check_finite("time_s", time_s)
     steps = np.flatnonzero(np.diff(time_s) <= 0)
     if steps.size:
@@ -175,7 +221,7 @@ def _validated(
             f"time_s must be strictly increasing; row {steps[0] + 1} has {time_s[steps[0] + 1]} "
             f"after {time_s[steps[0]]}"
         )
-    return time_s, position, click, clutch, targets
+    return time_s
 
 
 def _check_shape(name: str, array: np.ndarray, expected: tuple[int | None, ...]) -> None:

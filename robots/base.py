@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal
 
 from teleop_core.messages import FollowerState, TaskEventKind, TaskView
 
@@ -38,6 +38,17 @@ class BackendState:
 
 
 @dataclass(frozen=True)
+class CameraFrame:
+    """One encoded camera image as a backend renders it; the runner stamps and publishes it."""
+
+    camera: str  # a key segment, e.g. "endoscope"
+    format: Literal["jpeg", "png"]
+    width_px: int
+    height_px: int
+    data: bytes
+
+
+@dataclass(frozen=True)
 class TaskOccurrence:
     """A task event as the backend reports it; the runner stamps and publishes it."""
 
@@ -52,6 +63,7 @@ class FollowerBackend(ABC):
     name: ClassVar[str]
     config_class: ClassVar[type]
     control_rate_hz: ClassVar[float] = 1000.0  # how often ``step`` must run; the runner's default
+    task_dims: ClassVar[int] = 3  # how many coordinates its task uses: a leader must move in as many
 
     def __init__(self, config: Any) -> None:
         self.config = config
@@ -79,6 +91,19 @@ class FollowerBackend(ABC):
     def finished(self) -> bool:
         """True once the backend's task has nothing left to do."""
         return False
+
+    @property
+    def camera_rate_hz(self) -> float:
+        """How often the runner renders this backend's camera; 0: the backend has none."""
+        return 0.0
+
+    def camera_snapshot(self) -> Any:
+        """A cheap copy of what the camera sees, taken under the runner's lock (no rendering here)."""
+        raise NotImplementedError(f"{self} has no camera")
+
+    def render(self, snapshot: Any) -> CameraFrame:
+        """Render and encode a snapshot; the runner calls it in its camera thread, off the lock."""
+        raise NotImplementedError(f"{self} has no camera")
 
     def close(self) -> None:
         return None

@@ -6,6 +6,13 @@ cd "$(dirname "$0")/.."
 
 need_apt=()
 command -v ip >/dev/null 2>&1 || need_apt+=(iproute2)   # network namespaces for the across-machines test
+command -v npm >/dev/null 2>&1 || need_apt+=(nodejs npm)  # the independent MCAP reader in the interop test
+# offscreen OpenGL for the psm-mujoco endoscope camera: EGL over Mesa's software rasteriser
+if command -v dpkg-query >/dev/null 2>&1; then
+    for pkg in libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0; do
+        dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "ok installed" || need_apt+=("$pkg")
+    done
+fi
 if ((${#need_apt[@]})); then
     if [ "$(id -u)" -eq 0 ]; then
         apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need_apt[@]}"
@@ -18,3 +25,9 @@ python3 -c 'import sys; sys.exit(sys.version_info < (3, 11))' || { echo "setup: 
 [ -x .venv/bin/python ] || python3 -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
 .venv/bin/python -m pip install -q -e '.[test]'
+# the independent MCAP reader (@mcap/core) that tests/bridges/test_recording_interop.py runs
+if command -v npm >/dev/null 2>&1; then
+    npm ci --prefix tests/interop --no-audit --no-fund --loglevel=error >/dev/null
+else
+    echo "setup: npm not found: the MCAP interoperability test will fail (install nodejs and npm)" >&2
+fi

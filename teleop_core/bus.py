@@ -118,6 +118,33 @@ class Bus:
         callback = zenoh.handlers.Callback(on_sample, indirect=False)
         self._handles.append(self.session.declare_subscriber(key, callback))
 
+    def subscribe_queue(self, key: str, capacity: int) -> Callable[[], list[tuple[str, bytes, int | None]]]:
+        """Queue every sample on ``key`` inside Zenoh, with no Python run per sample; returns ``take()``.
+
+        ``take()`` empties the queue: ``(key, payload, timestamp_ns)`` in arrival order, the
+        timestamp being the sample's Zenoh timestamp (epoch ns; None unless timestamping is on, in
+        which case this session stamps each sample on arrival unless a sender already did). A full
+        queue holds up the senders (backpressure); it never drops. For a consumer of every message
+        that takes them in batches (the recorder), this costs a fraction of a callback per sample.
+        """
+        subscriber = self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity))
+        self._handles.append(subscriber)
+
+        def take() -> list[tuple[str, bytes, int | None]]:
+            taken = []
+            while (sample := subscriber.try_recv()) is not None:
+                stamp = sample.timestamp
+                taken.append(
+                    (
+                        str(sample.key_expr),
+                        sample.payload.to_bytes(),
+                        stamp.get_time_as_ntp64().as_nanos() if stamp is not None else None,
+                    )
+                )
+            return taken
+
+        return take
+
     def serve_config(self, role: str, process_id: str, description: Mapping[str, Any]) -> None:
         """Answer queries on ``keys.config`` with this process's configuration, as JSON."""
         key = keys.config(self.config.session, role, process_id)

@@ -19,8 +19,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from modeling.trials import format_rows, write_trials
-from teleop_core import keys
-from teleop_core.bus import BusConfig, open_bus
+from teleop_core import keys, plugins
+from teleop_core.bus import Bus, BusConfig, open_bus
 from teleop_core.messages import GatewayStatus, MessageError, TaskEvent, decode
 from teleop_core.scaling import check_scale
 from teleop_core.session import TrialCollector
@@ -38,6 +38,7 @@ class DemoConfig:
     timeout_s: float = 120.0
     follower: str = "cursor2d"
     log_level: str = "INFO"
+    record: Path | None = None  # an MCAP file: a `telescale record` process records the session
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.delay_s <= 10.0:
@@ -105,6 +106,30 @@ class ProcessGroup:
         self.close()
 
 
+def _start_recorder(
+    config: DemoConfig, group: ProcessGroup, bus: Bus, common: list[str], stop: threading.Event
+) -> bool:
+    """Start `telescale record` and wait until it records (its token follows its subscription)."""
+    meta = {
+        "user": config.user,
+        "trials": config.trials,
+        "delay_s": config.delay_s,
+        "scale": config.scale,
+        "seed": config.seed,
+        "follower": config.follower,
+    }
+    meta_args = [arg for key, value in meta.items() for arg in ("--meta", f"{key}={value}")]
+    group.start("recorder", telescale_command("record", "--out", str(config.record), *meta_args, *common))
+    deadline_s = time.monotonic() + 30.0
+    while bus.wait_alive({"recorder/recorder"}, timeout_s=0.5, stop=stop):
+        if stop.is_set():
+            raise KeyboardInterrupt
+        if group.dead() or time.monotonic() > deadline_s:
+            log.error("demo: the recorder did not start recording (exit codes %s)", group.dead())
+            return False
+    return True
+
+
 def run_demo(config: DemoConfig, *, out: Path | None = None) -> int:
     session = f"demo-{os.getpid()}"
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
@@ -145,6 +170,8 @@ def run_demo(config: DemoConfig, *, out: Path | None = None) -> int:
         with open_bus(hub) as bus, ProcessGroup() as group:
             bus.subscribe(keys.task_events(session), on_event)
             bus.subscribe(keys.gateway_status(session), on_status)
+            if config.record is not None and not _start_recorder(config, group, bus, common, stop_signal):
+                return 1
             group.start(
                 "follower",
                 telescale_command(
@@ -173,7 +200,16 @@ def run_demo(config: DemoConfig, *, out: Path | None = None) -> int:
             )
             group.start(
                 "leader",
-                telescale_command("leader", "--device", "sim-operator", "--seed", str(config.seed), *common),
+                telescale_command(
+                    "leader",
+                    "--device",
+                    "sim-operator",
+                    "--seed",
+                    str(config.seed),
+                    "-o",
+                    f"dims={plugins.load(plugins.FOLLOWERS, config.follower).task_dims}",
+                    *common,
+                ),
             )
             deadline = time.monotonic() + config.timeout_s * config.trials + 10.0
             while not finished.wait(0.2):

@@ -11,6 +11,7 @@ class Cursor2D(FollowerBackend):
     name = "cursor2d"
     config_class = Cursor2DConfig
     control_rate_hz = 100.0  # no dynamics: the cycle only checks the watchdog and reports
+    task_dims = 2
 
     def __init__(self, config: Cursor2DConfig) -> None:
         super().__init__(config)

@@ -1,10 +1,14 @@
-"""The ``sim-operator`` leader: a simulated person at the mouse, looking at the delayed screen."""
+"""The ``sim-operator`` leader: a simulated person looking at the delayed display, hand on the device.
+
+``dims=2``: at the mouse, in front of the paper's 2D game. ``dims=3``: at a hand-held master (MTM
+style), driving a follower such as the PSM, whose state and task it sees in metres.
+"""
 
 from __future__ import annotations
 
 from robots.base import DeviceSample, LeaderDevice
 from robots.sim_operator.config import SimOperatorConfig
-from robots.sim_operator.model import Observation, OperatorParams, SimOperator
+from robots.sim_operator.model import Observation, OperatorParams, SimOperator, Workspace
 from teleop_core.messages import FollowerState
 
 
@@ -27,11 +31,14 @@ class SimOperatorDevice(LeaderDevice):
 
     def reset(self, now_s: float) -> None:
         """Start over as the same user with the same noise, so a run repeats exactly."""
-        self.operator = SimOperator.from_seed(
-            self.config.seed,
-            screen_width_px=self.config.screen_width_px,
-            screen_height_px=self.config.screen_height_px,
-        )
+        config = self.config
+        if config.dims == 2:
+            workspace = Workspace.screen(config.screen_width_px, config.screen_height_px)
+            rotation = None
+        else:
+            workspace = Workspace(self._px(config.workspace_lower_m), self._px(config.workspace_upper_m))
+            rotation = config.rotation_matrix()
+        self.operator = SimOperator.from_seed(config.seed, workspace=workspace, frame_rotation=rotation)
 
     def observe(self, feedback: FollowerState, *, rtt_s: float | None, now_s: float) -> None:
         task = feedback.task
@@ -39,10 +46,10 @@ class SimOperatorDevice(LeaderDevice):
             self.operator.observe(None, rtt_s=rtt_s, now_s=now_s)  # nothing to do: hold still
             return
         observation = Observation(
-            instrument_px=(feedback.position[0], feedback.position[1]),
-            target_px=(task.target[0], task.target[1]),
-            next_target_px=None if task.next_target is None else (task.next_target[0], task.next_target[1]),
-            target_radius_px=task.target_radius,
+            instrument_px=self._px(feedback.position),
+            target_px=self._px(task.target),
+            next_target_px=None if task.next_target is None else self._px(task.next_target),
+            target_radius_px=task.target_radius / self.config.unit_per_px,
             clicks=task.clicks,
             engaged=feedback.engaged,
             scale=feedback.scale,
@@ -51,4 +58,12 @@ class SimOperatorDevice(LeaderDevice):
 
     def sample(self, now_s: float) -> DeviceSample:
         hand = self.operator.step(now_s)
-        return DeviceSample(position=(*hand.position_px, 0.0), clutch=hand.clutch, clicks=hand.clicks)
+        unit = self.config.unit_per_px
+        x, y, *z = (c * unit for c in hand.position_px)
+        position = (x, y, z[0] if z else 0.0)  # the 2D pointer lies in the z = 0 plane
+        return DeviceSample(position=position, clutch=hand.clutch, clicks=hand.clicks)
+
+    def _px(self, point: tuple[float, ...]) -> tuple[float, ...]:
+        """The first ``dims`` coordinates of a point in the operator model's px."""
+        unit = self.config.unit_per_px
+        return tuple(c / unit for c in point[: self.config.dims])

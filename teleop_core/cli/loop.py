@@ -268,6 +268,12 @@ def register(
         "--timeout-s", type=float, default=120.0, help="give up a trial after this long (default: 120)"
     )
     p.add_argument("--follower", default="cursor2d", help="follower backend (default: cursor2d)")
+    p.add_argument(
+        "--record",
+        type=Path,
+        metavar="FILE.mcap",
+        help="record the session to this MCAP file (telescale record)",
+    )
     p.set_defaults(handler=_demo)
     registry["demo"] = p
     return registry
@@ -440,6 +446,8 @@ def _demo(args: argparse.Namespace) -> int:
     if args.follower not in plugins.installed(plugins.FOLLOWERS):
         followers = ", ".join(plugins.installed(plugins.FOLLOWERS))
         raise UserError(f"unknown follower {args.follower!r}; installed: {followers}")
+    if args.record is not None and not args.record.parent.is_dir():
+        raise UserError(f"--record {args.record}: folder {args.record.parent} does not exist")
     try:
         config = DemoConfig(
             delay_s=args.delay,
@@ -450,6 +458,7 @@ def _demo(args: argparse.Namespace) -> int:
             timeout_s=args.timeout_s,
             follower=args.follower,
             log_level=args.log_level,
+            record=args.record,
         )
     except ValueError as exc:
         raise UserError(str(exc)) from None

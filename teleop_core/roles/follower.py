@@ -6,25 +6,36 @@ command to the loop thread instead would cost a thread wake-up, about 0.1 ms her
 command. The loop sleeps to absolute deadlines; each cycle checks the watchdog and steps the
 backend, and the state goes out at its own, lower rate (``state_rate_hz``), as the dVRK publishes
 at 100 Hz while its control loop runs at 1 kHz.
+
+A backend with a camera (``camera_rate_hz`` > 0) is rendered in a thread of its own: it takes a
+snapshot of the scene under the lock and renders and encodes it outside, since a frame costs
+milliseconds of (software) GL that the control loop and the command callback must not wait for.
+At exit the follower logs how late its cycles started after their deadlines and how long their
+work took (``CycleStats``), so a benchmark can judge the real-time loop without instrumenting it.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
 import threading
 from dataclasses import dataclass, field
 from typing import Any
 
 from robots.base import FollowerBackend
 from teleop_core import keys
-from teleop_core.bus import Bus, BusConfig
+from teleop_core.bus import Bus, BusConfig, Publisher
 from teleop_core.clock import Clock, Deadlines, monotonic
 from teleop_core.follower_core import FollowerCore
-from teleop_core.messages import FollowerCommand
+from teleop_core.messages import CameraImage, FollowerCommand
 
 log = logging.getLogger(__name__)
 
 MAX_STEP_PERIODS = 10
+# The camera thread's nice value: when rendering and the 1 kHz loop want the same core, the loop wins
+# (a 30 Hz software-GL camera on 2 busy cores: the loop's p99 lateness 2.8–3.5 ms at nice 0, ~1 ms at 10).
+CAMERA_NICE = 10
 
 
 @dataclass(frozen=True)
@@ -49,6 +60,83 @@ class FollowerConfig:
             raise ValueError(f"max_speed must be > 0 (backend units/s), got {self.max_speed}")
         if not 0.001 <= self.watchdog_s <= 60:
             raise ValueError(f"watchdog must be in [1 ms, 60 s], got {self.watchdog_s} s")
+
+
+class CycleStats:
+    """Histograms of each cycle's start lateness (after its deadline) and work time, O(1) per cycle."""
+
+    BIN_S = 10e-6
+    N_BINS = 10_000  # 10 µs bins up to 100 ms; anything later lands in the last bin
+
+    def __init__(self) -> None:
+        self.late = [0] * self.N_BINS
+        self.work = [0] * self.N_BINS
+        self.cycles = 0
+
+    def add(self, late_s: float, work_s: float) -> None:
+        self.late[min(max(int(late_s / self.BIN_S), 0), self.N_BINS - 1)] += 1
+        self.work[min(max(int(work_s / self.BIN_S), 0), self.N_BINS - 1)] += 1
+        self.cycles += 1
+
+    @classmethod
+    def percentile_ms(cls, counts: list[int], q: float) -> float:
+        """The upper edge of the bin holding the q-th percentile (so never an underestimate)."""
+        rank = q / 100 * sum(counts)
+        total = 0
+        for index, count in enumerate(counts):
+            total += count
+            if total >= rank and count:
+                return (index + 1) * cls.BIN_S * 1e3
+        return 0.0
+
+    def summary(self) -> str:
+        return ", ".join(
+            f"{name} p50 {self.percentile_ms(counts, 50):.2f} p99 {self.percentile_ms(counts, 99):.2f} "
+            f"max {self.percentile_ms(counts, 100):.2f} ms"
+            for name, counts in (("late", self.late), ("work", self.work))
+        )
+
+
+def _run_camera(
+    backend: FollowerBackend,
+    lock: threading.Lock,
+    images: Publisher,
+    sender: str,
+    stop: threading.Event,
+    clock: Clock,
+) -> None:
+    # per thread on Linux, and inherited by the threads the GL driver starts from here
+    with contextlib.suppress(OSError):
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), CAMERA_NICE)
+    deadlines = Deadlines(backend.camera_rate_hz, clock())
+    seq = 0
+    while not stop.is_set():
+        deadlines.sleep_until_next(clock, stop)
+        if stop.is_set():
+            break
+        with lock:  # only the copy; rendering under the lock would stall the 1 kHz loop
+            t_s = clock()
+            snapshot = backend.camera_snapshot()
+        try:
+            frame = backend.render(snapshot)
+        except Exception as exc:  # any failure of the GL stack: the follower goes on without images
+            log.error("follower %s: camera off, rendering failed: %s", sender, exc)
+            return
+        seq += 1
+        images.put(
+            CameraImage(
+                sender=sender,
+                seq=seq,
+                t_s=t_s,
+                camera=frame.camera,
+                format=frame.format,
+                width=frame.width_px,
+                height=frame.height_px,
+                data=frame.data,
+            )
+        )
+    if deadlines.overruns:
+        log.info("follower %s: camera missed %d frames", sender, deadlines.overruns)
 
 
 def run_follower(
@@ -88,34 +176,63 @@ def run_follower(
         config.watchdog_s * 1e3,
     )
 
+    camera_stop = threading.Event()
+    camera: threading.Thread | None = None
+    if backend.camera_rate_hz > 0:
+        images = bus.publisher(keys.follower_camera(session, config.follower_id), "telemetry")
+        camera = threading.Thread(
+            target=_run_camera,
+            args=(backend, lock, images, config.follower_id, camera_stop, clock),
+            name="camera",
+            daemon=True,
+        )
+        camera.start()
+        log.info("follower %s: camera at %.0f Hz", config.follower_id, backend.camera_rate_hz)
+
     start_s = clock()
     deadlines = Deadlines(rate_hz, start_s)
     state_deadlines = Deadlines(state_rate_hz, start_s)
+    stats = CycleStats()
     last_tick_s = start_s
-    while not stop.is_set():
-        deadlines.sleep_until_next(clock, stop)
-        with lock:
-            now_s = clock()  # inside the lock: a command applied meanwhile must not look newer
-            # step the time that passed (after an overrun, more than a period), but never so much
-            # that a stall turns into one huge physics step
-            core.tick(min(now_s - last_tick_s, MAX_STEP_PERIODS * deadlines.period_s), now_s)
-            last_tick_s = now_s
-            state = core.state(now_s) if now_s >= state_deadlines.next_s else None
-            events = core.take_events(now_s)
-        if state is not None:
-            states.put(state)
-            state_deadlines.advance(now_s)
-        for event in events:
-            event_publisher.put(event)
-            log.log(
-                logging.DEBUG if event.kind == "click" else logging.INFO,
-                "trial %d: %s%s",
-                event.trial,
-                event.kind,
-                f" {event.metrics}" if event.metrics else "",
-            )
-        if config.exit_when_done and backend.finished:
-            log.info("follower %s: task finished", config.follower_id)
-            break
-    if deadlines.overruns:
-        log.info("follower %s: %d cycles overran", config.follower_id, deadlines.overruns)
+    try:
+        while not stop.is_set():
+            due_s = deadlines.next_s
+            deadlines.sleep_until_next(clock, stop)
+            with lock:
+                now_s = clock()  # inside the lock: a command applied meanwhile must not look newer
+                # step the time that passed (after an overrun, more than a period), but never so much
+                # that a stall turns into one huge physics step
+                core.tick(min(now_s - last_tick_s, MAX_STEP_PERIODS * deadlines.period_s), now_s)
+                last_tick_s = now_s
+                state = core.state(now_s) if now_s >= state_deadlines.next_s else None
+                events = core.take_events(now_s)
+            if state is not None:
+                states.put(state)
+                state_deadlines.advance(now_s)
+            for event in events:
+                event_publisher.put(event)
+                log.log(
+                    logging.DEBUG if event.kind == "click" else logging.INFO,
+                    "trial %d: %s%s",
+                    event.trial,
+                    event.kind,
+                    f" {event.metrics}" if event.metrics else "",
+                )
+            stats.add(now_s - due_s, clock() - now_s)
+            if config.exit_when_done and backend.finished:
+                log.info("follower %s: task finished", config.follower_id)
+                break
+    finally:
+        camera_stop.set()
+        if camera is not None:
+            camera.join()
+    elapsed_s = clock() - start_s
+    log.info(
+        "follower %s: %d cycles in %.1f s (%.1f Hz), %d overran; cycle %s",
+        config.follower_id,
+        stats.cycles,
+        elapsed_s,
+        stats.cycles / elapsed_s if elapsed_s > 0 else 0.0,
+        deadlines.overruns,
+        stats.summary(),
+    )

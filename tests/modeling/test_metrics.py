@@ -1,14 +1,15 @@
-"""Trial metrics on constructed trials whose values are derived by hand."""
+"""Trial metrics (2-D and 3-D) and the force penalty on constructed trials whose values are derived by hand."""
 
 from __future__ import annotations
 
+import itertools
 import math
 import re
 
 import numpy as np
 import pytest
 
-from modeling.metrics import SIMPSON_RULES, TrialMetrics, _simpson_avg, trial_metrics
+from modeling.metrics import SIMPSON_RULES, TrialMetrics, _simpson_avg, force_penalty, trial_metrics
 from modeling.trials import METRIC_COLUMNS
 
 
@@ -175,7 +176,12 @@ def _valid_log() -> dict[str, np.ndarray]:
     ("name", "broken", "message"),
     [
         ("time_s", lambda a: a[:, None], "time_s: expected a 1-D array of the N row times, got shape (9, 1)"),
-        ("position", lambda a: np.hstack([a, a[:, :1]]), "position: expected shape (9, 2), got (9, 3)"),
+        (
+            "position",
+            lambda a: np.hstack([a, a]),
+            "position: expected shape (9, 2) or (9, 3), got (9, 4)",
+        ),
+        ("position", lambda a: np.hstack([a, a[:, :1]]), "targets: expected shape (K, 3), got (3, 2)"),
         ("clutch", lambda a: a[:-1], "clutch: expected shape (9,), got (8,)"),
         ("click", lambda a: a.astype(int), "click: expected a bool array, got dtype int64"),
         ("click", lambda a: a & (np.arange(9) < 4), "expected at least 2 click rows (one movement), got 1"),
@@ -206,3 +212,200 @@ def test_bad_input_names_the_argument_and_the_values(name: str, broken, message:
 def test_bad_options_are_rejected(options: dict, message: str) -> None:
     with pytest.raises(ValueError, match=re.escape(message)):
         trial_metrics(**_valid_log(), **options)
+
+
+# ---- 3-D trials ------------------------------------------------------------------------------------
+
+
+def _rotation_3d(seed: int) -> np.ndarray:
+    q, r = np.linalg.qr(np.random.default_rng(seed).normal(size=(3, 3)))
+    q *= np.sign(np.diag(r))  # a uniformly random orthogonal matrix...
+    return q * np.linalg.det(q)  # ...made proper (det +1)
+
+
+def _wobbly_trial(dims: int, seed: int = 7) -> tuple[np.ndarray, ...]:
+    """Eight moves between scattered targets with noisy end points and a wobbly path (OSD > 0)."""
+    rng = np.random.default_rng(seed)
+    targets = rng.uniform(-60, 60, (8, dims))
+    ends = targets + rng.normal(0, 4, targets.shape)
+    time_s, position, click, clutch = _straight_trial(list(ends), list(np.cumsum(rng.uniform(0.5, 1, 8))), 30)
+    position += rng.normal(0, 1, position.shape)
+    clutch[rng.choice(clutch.size, 5, replace=False)] = False
+    return time_s, position, click, clutch, targets
+
+
+def test_a_planar_trial_turned_anywhere_in_3d_gives_its_2d_metrics() -> None:
+    time_s, position, click, clutch, targets = _wobbly_trial(dims=2)
+    planar = trial_metrics(time_s, position, click, clutch, targets).as_row()
+    assert planar["osd"] > 0 and planar["clutches"] > 0  # every metric is exercised
+    for seed in range(3):
+        rotation = _rotation_3d(seed)
+        turned = trial_metrics(
+            time_s, _turned(position, rotation), click, clutch, _turned(targets, rotation)
+        ).as_row()
+        assert turned == pytest.approx(planar, rel=1e-9)
+
+
+def _turned(points_2d: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """2-D points as the plane z = 0 of 3-D space, turned by ``rotation`` and moved off the origin."""
+    return np.pad(points_2d, ((0, 0), (0, 1))) @ rotation.T + (10.0, -250.0, 75.0)
+
+
+@pytest.mark.parametrize("mirror", [False, True])
+def test_3d_metrics_depend_on_no_axis_position_or_handedness(mirror: bool) -> None:
+    time_s, position, click, clutch, targets = _wobbly_trial(dims=3)
+    original = trial_metrics(time_s, position, click, clutch, targets).as_row()
+    transform = _rotation_3d(11) @ np.diag([1.0, 1.0, -1.0 if mirror else 1.0])
+    moved = trial_metrics(time_s, position @ transform.T - 30.0, click, clutch, targets @ transform.T - 30.0)
+    assert moved.as_row() == pytest.approx(original, rel=1e-9)
+
+
+@pytest.mark.parametrize(
+    ("axis", "side"),
+    [
+        ((1.0, 0.0), (0.0, 1.0)),  # 2-D: the published frame's y'
+        ((1.0, 0.0, 0.0), (0.0, 0.0, 1.0)),  # 3-D, missing above the board plane
+        ((1.0, 1.0, 1.0), (1.0, -1.0, 0.0)),  # 3-D, along no coordinate axis
+    ],
+)
+def test_a_miss_to_one_side_of_back_and_forth_moves_spreads_across_them(
+    axis: tuple[float, ...], side: tuple[float, ...]
+) -> None:
+    # Every end point sits δ to the same side w of its goal, so each movement starts δ·w off the
+    # line and heads for the goal tilted: u = (±L·a − δ·w)/√(L² + δ²). Then x' = u·δw is the same
+    # for all movements (no spread) and u × δw = ±Lδ/√(L² + δ²)·(a × w) alternates in sign: left of
+    # the movement one way, right of it the other, as in the published frame.
+    reach, delta = 120.0, 6.0
+    a, w = (np.array(v) / np.linalg.norm(v) for v in (axis, side))
+    goals = np.array([np.zeros_like(a), reach * a] * 2 + [np.zeros_like(a)])
+    log = _straight_trial(list(goals + delta * w), [0.0, 1.0, 2.0, 3.0, 4.0], 10)
+    metrics = trial_metrics(*log, goals, target_width=20.0)
+    spread = reach * delta / math.hypot(reach, delta)
+    assert metrics.effective_width == pytest.approx(4.133 * spread, rel=1e-12)
+    assert metrics.target_error == pytest.approx(delta, rel=1e-12)
+
+
+def test_straight_3d_moves_that_stop_on_the_goal_are_fully_efficient() -> None:
+    # each leg runs straight to its goal, rests there one sample, then clicks: the segment's path is
+    # the start-to-goal distance, nothing moves away from the goal, and every end point is exact
+    goals = np.random.default_rng(3).uniform(-50, 50, (6, 3))
+    samples, step_s = 25, 0.01
+    fractions = np.linspace(0.0, 1.0, samples + 1)[:, None]
+    legs = [a + fractions * (b - a) for a, b in itertools.pairwise(goals)]
+    position = np.concatenate([*legs, goals[-1:]])
+    click = np.zeros(len(position), bool)
+    click[:: samples + 1] = True
+    click[-1] = True
+    time_s = np.arange(len(position)) * step_s
+    metrics = trial_metrics(time_s, position, click, np.ones_like(click), goals, target_width=5.0)
+    spacing = np.linalg.norm(np.diff(goals, axis=0), axis=1)
+    movement_time_s = (samples + 1) * step_s
+    assert metrics.translation_efficiency == pytest.approx(1.0, rel=1e-12)
+    assert metrics.osd == 0.0 and metrics.target_error_rate == 0.0
+    assert metrics.target_error == pytest.approx(0.0, abs=1e-12)
+    assert metrics.effective_distance == pytest.approx(spacing.mean(), rel=1e-12)
+    assert metrics.movement_time_s == pytest.approx(movement_time_s, rel=1e-12)
+    assert metrics.movement_speed == pytest.approx(spacing.mean() / movement_time_s, rel=1e-12)
+    assert metrics.throughput_nominal == pytest.approx(math.log2(spacing.mean() / 5.0 + 1) / movement_time_s)
+
+
+def _3d_trial_missing_along_the_movement(
+    delta: float, samples: int = 20
+) -> tuple[tuple[np.ndarray, ...], dict]:
+    """Nine scattered 3-D goals; each end point misses its goal by δ along the movement, alternately
+    past it and short of it, so x' = ±δ, u × Δ = 0 and We = 4.133·δ over the 8 movements."""
+    goals = np.random.default_rng(5).uniform(-60, 60, (9, 3))
+    ends = [goals[0]]
+    for i, goal in enumerate(goals[1:], start=1):
+        toward = goal - ends[-1]
+        ends.append(goal + (-1) ** i * delta * toward / np.linalg.norm(toward))
+    ends_arr = np.array(ends)
+    log = _straight_trial(list(ends_arr), list(np.arange(9) * 0.8), samples)
+    start_to_goal = np.linalg.norm(goals[1:] - ends_arr[:-1], axis=1)
+    distance = np.linalg.norm(np.diff(ends_arr, axis=0), axis=1)
+    effective_distance = float(distance.mean())
+    expected = {
+        "movement_time_s": 0.8,
+        "target_error": delta,
+        "effective_width": 4.133 * delta,
+        "effective_distance": effective_distance,
+        "throughput": math.log2(effective_distance / (4.133 * delta) + 1) / 0.8,
+        "movement_speed": effective_distance / 0.8,
+        "translation_efficiency": float(np.mean(start_to_goal / (distance * (samples - 1) / samples))),
+    }
+    return (*log, goals), expected
+
+
+def test_3d_end_points_give_closed_form_metrics() -> None:
+    log, expected = _3d_trial_missing_along_the_movement(delta=2.0)
+    metrics = trial_metrics(*log, target_width=5.0).as_row()
+    assert {name: metrics[name] for name in expected} == pytest.approx(expected, rel=1e-12)
+    assert metrics["target_error_rate"] == 0.0  # δ = 2 is inside the 2.5 radius
+
+
+def test_lengths_follow_the_units_and_rates_do_not() -> None:
+    time_s, position_m, click, clutch, targets_m = _wobbly_trial(dims=3)
+    position_m, targets_m = position_m / 1000, targets_m / 1000
+    in_m = trial_metrics(time_s, position_m, click, clutch, targets_m, target_width=0.005).as_row()
+    in_mm = trial_metrics(
+        time_s, position_m * 1000, click, clutch, targets_m * 1000, target_width=5.0
+    ).as_row()
+    lengths = {
+        "osd",
+        "target_error",
+        "total_error",
+        "effective_width",
+        "effective_distance",
+        "movement_speed",
+    }
+    assert {k: in_mm[k] for k in lengths} == pytest.approx({k: 1000 * in_m[k] for k in lengths}, rel=1e-12)
+    assert {k: in_mm[k] for k in in_m.keys() - lengths} == pytest.approx(
+        {k: in_m[k] for k in in_m.keys() - lengths}, rel=1e-12
+    )
+    assert in_mm["throughput"] > 0 and in_mm["target_error_rate"] > 0  # the rates are not trivially 0
+
+
+# ---- force penalty ---------------------------------------------------------------------------------
+
+
+def _irregular_times(samples: int = 200) -> np.ndarray:
+    return 3.0 + 10.0 * np.linspace(0.0, 1.0, samples) ** 3  # dense at the start, sparse at the end
+
+
+def test_a_constant_force_averages_to_itself_and_no_contact_to_zero() -> None:
+    time_s = _irregular_times()
+    assert force_penalty(time_s, np.full(time_s.size, 1.7)) == pytest.approx(1.7, rel=1e-12)
+    assert force_penalty(time_s, np.zeros(time_s.size)) == 0.0
+
+
+def test_the_average_is_over_time_not_over_samples() -> None:
+    # F = 2 + 3·(t − t0) over 10 s averages to 2 + 3·5 = 17 N (the trapezoid rule is exact for a
+    # line); the mean of the samples, crowded at the start, would be far lower
+    time_s = _irregular_times()
+    force_n = 2.0 + 3.0 * (time_s - time_s[0])
+    assert force_penalty(time_s, force_n) == pytest.approx(17.0, rel=1e-12)
+    assert force_n.mean() < 10.0
+
+
+def test_a_touch_counts_for_its_duration() -> None:
+    # 4 N for 1 s of a 10 s trial, sampled at 1 kHz: 0.4 N, up to the one sample period of ramp
+    # at each edge that a sampled step has
+    time_s = np.arange(10_001) * 1e-3
+    force_n = np.where((time_s >= 2.0) & (time_s < 3.0), 4.0, 0.0)
+    assert force_penalty(time_s, force_n) == pytest.approx(0.4, abs=4.0 * 1e-3 / 10.0)
+
+
+@pytest.mark.parametrize(
+    ("time_s", "force_n", "message"),
+    [
+        ([0.0, 1.0, 2.0], [1.0, -0.5, 1.0], "force_n: expected magnitudes ≥ 0 N, got -0.5 in row 1"),
+        ([0.0, 1.0, 2.0], [1.0, np.nan, 1.0], "force_n: expected finite values, got nan in row 1"),
+        ([0.0, 1.0, 2.0], [1.0, 1.0], "force_n: expected shape (3,), got (2,)"),
+        ([0.0, 1.0, 2.0], [[1.0, 0.0, 0.0]] * 3, "force_n: expected shape (3,), got (3, 3)"),
+        ([0.0, 1.0, 1.0], [1.0, 1.0, 1.0], "time_s must be strictly increasing; row 2 has 1.0 after 1.0"),
+        ([0.0], [1.0], "time_s: expected at least 2 rows (a trial spans time), got 1"),
+    ],
+)
+def test_force_penalty_rejects_bad_input(time_s: list, force_n: list, message: str) -> None:
+    with pytest.raises(ValueError, match=re.escape(message)):
+        force_penalty(np.array(time_s), np.array(force_n))

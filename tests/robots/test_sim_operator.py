@@ -1,4 +1,5 @@
-"""The simulated operator: its users, its strokes, and whole trials in an offline closed loop."""
+"""The simulated operator: its users, its strokes, and whole trials in an offline closed loop, in 2D
+(the paper's game) and in 3D (a hand-held master driving the PSM's reach task)."""
 
 from __future__ import annotations
 
@@ -7,12 +8,17 @@ import functools
 import math
 from dataclasses import dataclass
 
+import msgspec
 import numpy as np
 import pytest
 
-from robots.base import DeviceSample, Setpoint
+from robots.base import BackendState, DeviceSample, FollowerBackend, Setpoint, TaskOccurrence
 from robots.cursor2d.backend import Cursor2D
 from robots.cursor2d.config import Cursor2DConfig
+from robots.psm.backend import PsmMujoco
+from robots.psm.config import PsmMujocoConfig
+from robots.psm.scene import TaskScene
+from robots.psm.task import ReachTask, ReachTaskConfig
 from robots.sim_operator.config import SimOperatorConfig
 from robots.sim_operator.device import SimOperatorDevice
 from robots.sim_operator.model import (
@@ -20,10 +26,14 @@ from robots.sim_operator.model import (
     Observation,
     OperatorParams,
     SimOperator,
+    Workspace,
+    across_directions,
     minimum_jerk,
 )
+from teleop_core import plugins
 from teleop_core.delay_line import DelayLine, FixedDelay
 from teleop_core.messages import FollowerState, TaskView
+from teleop_core.rotations import quat_to_matrix
 from teleop_core.scaling import MotionScaler
 
 RATE_HZ = 250.0
@@ -45,13 +55,27 @@ class LoopRun:
 
 
 def run_trial(*, seed: int, delay_s: float, scale: float, limit_s: float = 150.0) -> LoopRun:
-    """One trial on a simulated clock: device → forward delay d/2 → scaler → Cursor2D → back d/2.
-
-    The device receives only what comes out of the return delay line, through ``observe``.
-    """
+    """One trial of the 2D game."""
     device = SimOperatorDevice(SimOperatorConfig(seed=seed, rate_hz=RATE_HZ))
     backend = Cursor2D(Cursor2DConfig(trials=1, seed=seed))
-    scaler = MotionScaler(scale, start_position=backend.state().position)
+    return run_loop(device, backend, delay_s=delay_s, scale=scale, limit_s=limit_s)
+
+
+def run_loop(
+    device: SimOperatorDevice,
+    backend: FollowerBackend,
+    *,
+    delay_s: float,
+    scale: float,
+    limit_s: float = 150.0,
+    frame_rotation: np.ndarray | None = None,
+) -> LoopRun:
+    """One trial on a simulated clock: device → forward delay d/2 → scaler → backend → back d/2.
+
+    The device receives only what comes out of the return delay line, through ``observe``; the
+    scaler turns leader motion into the follower's frame by ``frame_rotation``, as the gateway does.
+    """
+    scaler = MotionScaler(scale, start_position=backend.state().position, frame_rotation=frame_rotation)
     forward: DelayLine[DeviceSample] = DelayLine(FixedDelay(delay_s / 2))
     back: DelayLine[FollowerState] = DelayLine(FixedDelay(delay_s / 2))
     calls: list[Call] = []
@@ -72,6 +96,7 @@ def run_trial(*, seed: int, delay_s: float, scale: float, limit_s: float = 150.0
             engaged = not leader.clutch
             backend.apply(Setpoint(tuple(command), clicks=leader.clicks, engaged=engaged, scale=scale), now_s)
             applied += 1
+        backend.step(1.0 / RATE_HZ, now_s)
         state = backend.state()
         feedback = FollowerState(
             sender="follower",
@@ -91,7 +116,8 @@ def run_trial(*, seed: int, delay_s: float, scale: float, limit_s: float = 150.0
                 metrics = event.metrics
         if metrics is not None:
             break
-    return LoopRun(metrics, now_s, backend.task.clicks_total, calls)
+    task = backend.state().task
+    return LoopRun(metrics, now_s, 0 if task is None else task.clicks, calls)
 
 
 @functools.cache
@@ -345,3 +371,318 @@ def test_under_delay_a_lower_scale_makes_less_error() -> None:
 def test_the_clutch_is_used_at_scale_0_1_and_not_at_1_0() -> None:
     assert all(trial_row(seed, 0.0, 0.1)["clutches"] >= 3 for seed in SEEDS)
     assert all(trial_row(seed, delay_s, 1.0)["clutches"] == 0 for seed in SEEDS for delay_s in (0.0, 0.5))
+
+
+# ---- 3D on the model directly --------------------------------------------------------------------
+
+BOX_PX = Workspace((-750.0, -500.0, -500.0), (750.0, 500.0, 500.0))  # the default MTM box, 0.2 mm px-eq
+ORIGIN = (0.0, 0.0, 0.0)
+
+
+def view(instrument_px: tuple[float, ...], target_px: tuple[float, ...], *, scale: float) -> Observation:
+    return Observation(instrument_px, target_px, None, 25.0, 0, True, scale)
+
+
+def test_a_3d_stroke_is_straight_capped_in_speed_and_aims_short_by_the_gain() -> None:
+    operator = SimOperator(QUIET, np.random.default_rng(0), workspace=BOX_PX)
+    direction = np.array([2.0, -1.0, 2.0]) / 3.0
+    # 200 px-eq to go at scale 0.4: μ·200/0.4 = 475 px-eq of hand; one stroke and its wait fit in 0.6 s
+    times, hand, clutch, _ = drive(operator, view(ORIGIN, tuple(200.0 * direction), scale=0.4), seconds=0.6)
+    np.testing.assert_allclose(np.cross(hand, direction), 0.0, atol=1e-9)  # on the line, all the way
+    np.testing.assert_allclose(hand[-1], 475.0 * direction, atol=1e-6)
+    speed = np.linalg.norm(np.diff(hand, axis=0), axis=1) / np.diff(times)
+    assert speed.max() == pytest.approx(QUIET.peak_speed_px_s, rel=1e-3)
+    assert not clutch.any()
+
+
+def test_a_3d_stroke_that_does_not_fit_in_the_box_is_made_with_a_clutch() -> None:
+    operator = SimOperator(QUIET, np.random.default_rng(0), workspace=BOX_PX)
+    # 200 px-eq down at scale 0.2: 950 px-eq of hand from the centre of a box 1000 px-eq deep
+    times, hand, clutch, _ = drive(operator, view(ORIGIN, (0.0, 0.0, -200.0), scale=0.2), seconds=1.8)
+    pressed = int(np.argmax(clutch))
+    released = pressed + int(np.argmin(clutch[pressed:]))
+    assert times[pressed] == pytest.approx(QUIET.visuomotor_delay_s + QUIET.key_s, abs=2e-3)
+    np.testing.assert_allclose(hand[released], (0.0, 0.0, 475.0), atol=1.0)  # back up, disengaged
+    assert hand[released:, 2].min() == pytest.approx(-475.0, abs=1.0)  # then down, engaged
+    assert np.all(hand >= BOX_PX.lower_px) and np.all(hand <= BOX_PX.upper_px)
+
+
+def test_the_hand_moves_in_the_leader_frame_for_an_error_seen_in_the_follower_frame() -> None:
+    quarter_turn_z = quat_to_matrix((math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5)))  # hand x → follower y
+    operator = SimOperator(QUIET, np.random.default_rng(0), workspace=BOX_PX, frame_rotation=quarter_turn_z)
+    _, hand, _, _ = drive(operator, view(ORIGIN, (0.0, 200.0, 0.0), scale=0.4), seconds=0.6)
+    np.testing.assert_allclose(hand[-1], (475.0, 0.0, 0.0), atol=1e-6)
+
+
+@pytest.mark.parametrize("dims", [2, 3])
+def test_across_directions_complete_an_orthonormal_basis(dims: int) -> None:
+    rng = np.random.default_rng(dims)
+    for along in [*np.eye(dims), *rng.normal(size=(100, dims))]:
+        along = along / np.linalg.norm(along)
+        basis = np.array([along, *across_directions(along)])
+        np.testing.assert_allclose(basis @ basis.T, np.eye(dims), atol=1e-12)
+    np.testing.assert_array_equal(across_directions(np.array([0.6, 0.8]))[0], (-0.8, 0.6))  # as in 2D
+
+
+def test_3d_inputs_are_checked() -> None:
+    with pytest.raises(ValueError, match="2 or 3 coordinates"):
+        Workspace((0.0,), (1.0,))
+    with pytest.raises(ValueError, match="lower_px < upper_px"):
+        Workspace((0.0, 0.0, 5.0), (1.0, 1.0, 5.0))
+    with pytest.raises(ValueError, match="2 or 3 coordinates"):
+        Observation((0.0, 0.0, 0.0), (1.0, 1.0), None, 25.0, 0, True, 1.0)
+    rng = np.random.default_rng(0)
+    with pytest.raises(ValueError, match=r"frame_rotation must be a 3×3 rotation matrix"):
+        SimOperator(QUIET, rng, workspace=BOX_PX, frame_rotation=np.diag([1.0, 1.0, -1.0]))
+    with pytest.raises(ValueError, match=r"frame_rotation must be a 2×2 rotation matrix"):
+        SimOperator(QUIET, rng, frame_rotation=np.eye(3))
+    with pytest.raises(ValueError, match="a 3D operator cannot use a 2D observation"):
+        SimOperator(QUIET, rng, workspace=BOX_PX).observe(screen(CENTRE_PX, CENTRE_PX), rtt_s=None, now_s=0.0)
+
+
+# ---- 3D through the device ------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("options", "match"),
+    [
+        ({"dims": 4}, r"dims must be 2 or 3, got 4"),
+        ({"workspace_lower_m": (-0.1, -0.1, -0.1)}, r"workspace_lower_m applies only with dims=3"),
+        ({"frame_rotation": "0,0,0,1"}, r"frame_rotation applies only with dims=3"),
+        ({"dims": 3, "screen_width_px": 1920.0}, r"screen_width_px applies only with dims=2"),
+        (
+            {"dims": 3, "frame_rotation": "1,1,0,0"},
+            r"frame_rotation: a rotation is 'w,x,y,z' .* got '1,1,0,0'",
+        ),
+        ({"dims": 3, "frame_rotation": 90.0}, r"frame_rotation: .*has no attribute"),
+        ({"dims": 3, "workspace_upper_m": (0.15, 0.1, "x")}, r"workspace_upper_m must be 3 finite numbers"),
+        (
+            {"dims": 3, "workspace_upper_m": (0.15, 0.1, -0.095)},
+            r"workspace_upper_m − workspace_lower_m must be in \[0.01, 5\] m .* 0.005 m on axis z",
+        ),
+        ({"dims": 3, "length_unit_m": 0.0}, r"length_unit_m must be in \[1e-6, 0.01\] m, got 0.0"),
+    ],
+)
+def test_3d_config_rejects_bad_options_naming_the_field(options: dict[str, object], match: str) -> None:
+    with pytest.raises(ValueError, match=rf"SimOperatorConfig\.{match}"):
+        SimOperatorConfig(**options)  # type: ignore[arg-type]
+
+
+def test_the_frame_rotation_is_written_as_the_gateway_takes_it() -> None:
+    as_rpy = SimOperatorConfig(dims=3, frame_rotation="rpy:0,0,90")
+    as_quaternion = SimOperatorConfig(dims=3, frame_rotation="0.7071068,0,0,0.7071068")
+    np.testing.assert_allclose(as_rpy.rotation_matrix(), as_quaternion.rotation_matrix(), atol=1e-7)
+    assert SimOperatorConfig(frame_rotation="1.0, 0, 0, 0").dims == 2  # the identity is no 3D option
+
+
+def test_3d_options_come_as_strings_or_toml_lists() -> None:
+    device = plugins.make_leader(
+        "sim-operator", {"dims": "3", "frame_rotation": "rpy:0,0,90", "workspace_upper_m": "0.2,0.1,0.1"}
+    )
+    assert device.config.workspace_upper_m == (0.2, 0.1, 0.1)
+    toml_box = {"workspace_lower_m": [-0.2, 0.0, -0.1], "workspace_upper_m": [0.2, 0.3, 0.1]}
+    from_toml = plugins.make_leader("sim-operator", {"dims": 3, **toml_box})
+    assert from_toml.config.workspace_lower_m == (-0.2, 0.0, -0.1)
+    assert from_toml.sample(0.0).position == pytest.approx((0.0, 0.15, 0.0))  # starts at the box centre
+
+
+def test_the_3d_device_is_the_model_in_px_equivalents_of_length_unit_m() -> None:
+    config = SimOperatorConfig(seed=5, dims=3, length_unit_m=0.0004, frame_rotation="0.6,0,0.8,0")
+    device = SimOperatorDevice(config)
+    unit = config.length_unit_m
+
+    def px(point_m: tuple[float, ...]) -> tuple[float, ...]:
+        return tuple(c / unit for c in point_m)
+
+    model = SimOperator.from_seed(
+        5,
+        workspace=Workspace(px(config.workspace_lower_m), px(config.workspace_upper_m)),
+        frame_rotation=quat_to_matrix((0.6, 0.0, 0.8, 0.0)),
+    )
+    tip_m, target_m, next_m = (0.0, 0.0, -0.15), (0.03, -0.02, -0.175), (0.0, 0.04, -0.15)
+    task = TaskView(
+        trial=0, target_index=0, target=target_m, next_target=next_m, target_radius=0.005, clicks=0
+    )
+    feedback = msgspec.structs.replace(follower_state(task), position=tip_m, scale=0.5)
+    seen = Observation(px(tip_m), px(target_m), px(next_m), 0.005 / unit, 0, True, 0.5)
+    moved = False
+    for tick in range(500):
+        now_s = tick / RATE_HZ
+        device.observe(feedback, rtt_s=0.1, now_s=now_s)
+        model.observe(seen, rtt_s=0.1, now_s=now_s)
+        sample, hand = device.sample(now_s), model.step(now_s)
+        np.testing.assert_allclose(sample.position, np.array(hand.position_px) * unit, rtol=1e-12, atol=1e-15)
+        assert sample.orientation is None  # the PSM keeps its orientation
+        moved |= np.linalg.norm(sample.position) > 0.01
+    assert moved
+
+
+# ---- 3D: a hand-held master driving the PSM's reach task ------------------------------------------
+
+SCENE = TaskScene()
+MASTER = SimOperatorConfig(dims=3)  # the default hand workspace
+BIG_BOX_M = {"workspace_lower_m": (-2.0, -2.0, -2.0), "workspace_upper_m": (2.0, 2.0, 2.0)}  # never reached
+
+
+class KinematicPsm(FollowerBackend):
+    """The PSM's reach task (``robots.psm.task``) on a massless tool tip, for fast closed-loop trials.
+
+    The tip goes where it is commanded, clamped to the task box as ``psm-mujoco`` clamps it, but stops
+    on the board as MuJoCo's contact stops it. No force is modelled (0 N is recorded): what the
+    PSM's servo would turn into contact force is how far the command went below the board, kept in
+    ``max_press_m``.
+    """
+
+    name = "kinematic-psm"
+    config_class = ReachTaskConfig
+
+    def __init__(self, config: ReachTaskConfig) -> None:
+        super().__init__(config)
+        self.reset(0.0)
+
+    def reset(self, now_s: float) -> None:
+        self.task = ReachTask(self.config, SCENE)
+        self.tip_m = np.array(SCENE.box_center_m)
+        self.path_m: list[np.ndarray] = [self.tip_m]  # one tip position per applied command
+        self.max_press_m = 0.0
+        self._clicks_seen: int | None = None
+
+    def apply(self, setpoint: Setpoint, now_s: float) -> Setpoint:
+        commanded = SCENE.clamp_to_box(np.array(setpoint.position))
+        self.max_press_m = max(self.max_press_m, SCENE.board_top_z_m - commanded[2])
+        self.tip_m = np.array([commanded[0], commanded[1], max(commanded[2], SCENE.board_top_z_m)])
+        self.path_m.append(self.tip_m)
+        clicks = 0 if self._clicks_seen is None else max(setpoint.clicks - self._clicks_seen, 0)
+        self._clicks_seen = setpoint.clicks
+        self.task.record(
+            now_s,
+            self.tip_m,
+            engaged=setpoint.engaged,
+            clicks=clicks,
+            scale=setpoint.scale,
+            contact_force_n=0.0,
+        )
+        return setpoint
+
+    def step(self, dt_s: float, now_s: float) -> None:
+        return None
+
+    def state(self) -> BackendState:
+        return BackendState(position=tuple(self.tip_m), task=self.task.view())
+
+    def take_events(self) -> list[TaskOccurrence]:
+        return self.task.take_events()
+
+
+@dataclass
+class Trial3D:
+    run: LoopRun
+    device: SimOperatorDevice
+    backend: KinematicPsm
+
+    @property
+    def metrics(self) -> dict[str, float]:
+        """The reach task's trial metrics: lengths in mm."""
+        assert self.run.metrics is not None, f"no trial_end by {self.run.end_s} s (clicks: {self.run.clicks})"
+        return self.run.metrics
+
+
+def run_trial_3d(*, seed: int, delay_s: float, scale: float, **options: object) -> Trial3D:
+    """One 3D trial; ``options`` go to the device's config (e.g. ``frame_rotation``)."""
+    device = SimOperatorDevice(SimOperatorConfig(seed=seed, rate_hz=RATE_HZ, dims=3, **options))  # type: ignore[arg-type]
+    backend = KinematicPsm(ReachTaskConfig(seed=seed))
+    rotation = device.config.rotation_matrix()
+    run = run_loop(device, backend, delay_s=delay_s, scale=scale, frame_rotation=rotation)
+    return Trial3D(run, device, backend)
+
+
+@functools.cache
+def trial_3d(seed: int, delay_s: float, scale: float) -> Trial3D:
+    return run_trial_3d(seed=seed, delay_s=delay_s, scale=scale)
+
+
+def mean_3d(delay_s: float, scale: float, key: str) -> float:
+    return float(np.mean([trial_3d(seed, delay_s, scale).metrics[key] for seed in SEEDS]))
+
+
+def hand_path_m(trial: Trial3D) -> np.ndarray:
+    return np.array([item.position for kind, item, _ in trial.run.calls if kind == "sample"])
+
+
+@pytest.mark.parametrize("delay_s", [0.0, 0.25, 0.5, 0.75])
+@pytest.mark.parametrize("scale", [0.2, 0.5, 1.0])
+def test_3d_targets_are_reached_within_the_give_up_limits(delay_s: float, scale: float) -> None:
+    for seed in (0, 1):
+        trial = trial_3d(seed, delay_s, scale)
+        assert trial.run.clicks == 10, f"seed {seed}: {trial.run.clicks} of 10 targets"
+        assert trial.device.operator.give_ups == 0, f"seed {seed} gave up on a target"
+        # without delay every click is in the target; under delay a user who accounts for little of
+        # its in-flight command (seed 0: κ = 0.53) clicks past some, as people do, but not far
+        allowed_miss_percent = 0.0 if delay_s == 0 else 50.0
+        assert trial.metrics["target_error_rate"] <= allowed_miss_percent, f"seed {seed}"
+        assert trial.metrics["target_error"] < 10.0, f"seed {seed}"  # mm, two target radii
+        hand = hand_path_m(trial)  # leader m: it stayed in the master's workspace
+        assert np.all(hand >= MASTER.workspace_lower_m) and np.all(hand <= MASTER.workspace_upper_m)
+
+
+def test_3d_error_and_overshoot_grow_with_delay() -> None:
+    for key in ("osd", "target_error", "movement_time_s"):
+        assert mean_3d(0.75, 0.5, key) > mean_3d(0.0, 0.5, key), key
+
+
+def test_3d_strokes_that_end_below_the_board_press_into_it_more_under_delay() -> None:
+    # the operator knows no surface: the uncompensated tail of its strokes under delay carries the
+    # command below the board at the targets resting on it, which the PSM's servo turns into force
+    presses_m = {
+        d: np.array([trial_3d(seed, d, 0.5).backend.max_press_m for seed in SEEDS]) for d in (0.0, 0.75)
+    }
+    assert presses_m[0.75].mean() > presses_m[0.0].mean()
+    assert np.count_nonzero(presses_m[0.75]) >= 2
+
+
+def test_3d_clutches_when_the_workspace_is_small_and_not_otherwise() -> None:
+    small_box = {"workspace_lower_m": (-0.04, -0.04, -0.04), "workspace_upper_m": (0.04, 0.04, 0.04)}
+    for seed in (0, 1, 2):
+        small = run_trial_3d(seed=seed, delay_s=0.25, scale=0.5, **small_box)
+        assert small.run.clicks == 10 and small.device.operator.give_ups == 0
+        assert small.metrics["clutches"] >= 3, f"seed {seed}"
+        assert np.all(np.abs(hand_path_m(small)) <= 0.04 + 1e-12)  # the hand stops at the box faces
+        assert trial_3d(seed, 0.25, 1.0).metrics["clutches"] == 0
+
+
+def test_3d_frame_rotation_is_honoured() -> None:
+    # a rotation about a skew axis; the workspace is made too big to reach, so that nothing but
+    # the rotation differs between the two runs
+    wxyz = np.array([0.8, 0.2, -0.4, 0.4]) / np.linalg.norm([0.8, 0.2, -0.4, 0.4])
+    rotation_text = ",".join(repr(float(c)) for c in wxyz)
+    plain = run_trial_3d(seed=4, delay_s=0.5, scale=0.5, **BIG_BOX_M)
+    turned = run_trial_3d(seed=4, delay_s=0.5, scale=0.5, frame_rotation=rotation_text, **BIG_BOX_M)
+    assert plain.run.clicks == turned.run.clicks == 10
+    assert turned.device.operator.strokes == plain.device.operator.strokes
+    # the same instrument path, made with a hand that moved Rᵀ times as much
+    np.testing.assert_allclose(np.array(turned.backend.path_m), np.array(plain.backend.path_m), atol=1e-9)
+    plain_hand, turned_hand = hand_path_m(plain), hand_path_m(turned)
+    rotation = quat_to_matrix(tuple(wxyz))
+    np.testing.assert_allclose(
+        turned_hand - turned_hand[0], (plain_hand - plain_hand[0]) @ rotation, atol=1e-9
+    )
+    assert np.abs(turned_hand - plain_hand).max() > 0.05  # and the hand really moved differently
+
+
+def test_the_3d_operator_does_the_reach_task_on_the_mujoco_psm() -> None:
+    # the real follower: IK, joint speed limits, physics at 1 kHz (stepped 4 ms at a time here) and
+    # the board's contact, which turns the operator's overshoot into the force penalty
+    device = SimOperatorDevice(SimOperatorConfig(seed=1, rate_hz=RATE_HZ, dims=3))
+    backend = PsmMujoco(PsmMujocoConfig(seed=1, camera_hz=0.0))
+    run = run_loop(device, backend, delay_s=0.25, scale=0.5)
+    backend.close()
+    assert run.metrics is not None, f"no trial_end by {run.end_s} s (clicks: {run.clicks})"
+    assert device.operator.give_ups == 0
+    assert run.metrics["target_error_rate"] <= 20.0
+    # a user who overshoots under a long delay presses into the board: the force penalty sees it
+    device = SimOperatorDevice(SimOperatorConfig(seed=0, rate_hz=RATE_HZ, dims=3))
+    backend = PsmMujoco(PsmMujocoConfig(seed=0, camera_hz=0.0))
+    run = run_loop(device, backend, delay_s=0.75, scale=1.0)
+    backend.close()
+    assert run.metrics is not None and device.operator.give_ups == 0
+    assert run.metrics["force_penalty"] > 1.0  # N, time-averaged over the trial

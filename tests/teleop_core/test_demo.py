@@ -67,6 +67,31 @@ def test_demo_prints_and_writes_one_plausible_trial(tmp_path: Path, demo_process
     )
 
 
+def test_demo_runs_a_3d_trial_on_the_mujoco_psm(tmp_path: Path, demo_process):
+    out = tmp_path / "trials.csv"
+    with (tmp_path / "demo.log").open("wb") as stderr:
+        process = subprocess.Popen(
+            telescale_command(*DEMO, "--follower", "psm-mujoco", "--out", str(out)),
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=stderr,
+            start_new_session=True,
+        )
+    demo_process.append(process)
+    stdout, _ = process.communicate(timeout=140)
+    log_text = (tmp_path / "demo.log").read_text(errors="replace")
+    assert process.returncode == 0, log_text[-3000:]
+    assert "device sim-operator" in log_text and "backend psm-mujoco" in log_text
+    frame = read_trials(out)
+    assert len(frame) == 1 and stdout.decode().count("\n") == 2  # the header and the row, printed
+    row = frame.loc[0]
+    assert row["user"] == "sim1" and row["latency_s"] == 0.25 and row["scale"] == 0.4
+    # lengths in mm: the targets are 10 mm wide and 57-78 mm apart
+    assert 40.0 < row["effective_distance"] < 100.0
+    assert 0.0 <= row["target_error"] < 10.0
+    assert row["force_penalty"] >= 0.0 and row["throughput"] > 0
+
+
 def _children(pid: int) -> dict[int, str]:
     """Direct children of ``pid``, with their start time (to tell a reused pid apart)."""
     children = {}

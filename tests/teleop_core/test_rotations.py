@@ -51,3 +51,24 @@ def test_parse_rotation_rejects_anything_else(spec: str) -> None:
 def test_quat_to_matrix_rejects_degenerate_quaternions(quat: tuple[float, ...]) -> None:
     with pytest.raises(ValueError, match="quaternion"):
         quat_to_matrix(quat)
+
+
+def test_matrix_to_quat_gives_python_floats_that_a_message_can_carry() -> None:
+    from teleop_core.messages import FollowerCommand, decode, encode
+
+    quat = matrix_to_quat(parse_rotation("rpy:10,20,30"))
+    assert all(type(c) is float for c in quat)
+    command = FollowerCommand(
+        sender="gw",
+        seq=1,
+        t_s=0.0,
+        position=(0.0, 0.0, 0.0),
+        orientation=quat,
+        engaged=True,
+        scale=1.0,
+        leader="lead",
+        leader_seq=1,
+        leader_t_s=0.0,
+        gateway_t_s=0.0,
+    )
+    assert decode(encode(command), FollowerCommand).orientation == quat
