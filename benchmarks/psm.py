@@ -24,7 +24,7 @@ What is measured, and how:
   ``--duration-s``. At exit the follower logs its cycle statistics over its whole run: the cycle
   rate, the deadlines it missed, and how late each cycle started after its deadline (the
   "overrun" of the target; 10 µs bins, upper edges) and how long its work took. The tracking error
-  is the measured tool point against the command its state echoes (so it includes the servo lag).
+  is the measured jaw tip against the command its state echoes (so it includes the servo lag).
 
 Targets: IK per cycle p99 ≤ 100 µs; cycle lateness p99 ≤ 0.5 ms at ≥ 990 Hz; follower ≤ 0.5 core;
 IK position error p99 ≤ 0.1 mm on reachable targets. Writes a table to stdout and JSON to
@@ -58,7 +58,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from robots.base import Setpoint
 from robots.psm import kinematics
-from robots.psm.backend import PsmMujoco, home_joint_positions
+from robots.psm.backend import TIP_LENGTH_M, PsmMujoco, home_joint_positions
 from robots.psm.config import PsmMujocoConfig
 from robots.psm.ik import PsmIk
 from robots.psm.scene import TaskScene
@@ -105,6 +105,12 @@ def trajectory(t_s: float) -> tuple[np.ndarray, np.ndarray]:
     c, s = math.cos(tilt_rad), math.sin(tilt_rad)
     tilt = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])  # about the tool's x
     return position_m, HOME_POSE[:3, :3] @ tilt
+
+
+def tip_trajectory(t_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """``trajectory`` as the backend is commanded: the jaw tip's position (the IK works on the tool point)."""
+    position_m, rotation = trajectory(t_s)
+    return position_m + rotation[:, 2] * TIP_LENGTH_M, rotation
 
 
 def _stats_us(values_s: np.ndarray) -> dict[str, float]:
@@ -183,7 +189,7 @@ def measure_backend_cycle(cycles: int) -> dict:
     cycle_s, state_s = [], []
     for k in range(cycles):
         now_s = k / RATE_HZ
-        position_m, rotation = trajectory(now_s)
+        position_m, rotation = tip_trajectory(now_s)
         setpoint = Setpoint(position=tuple(position_m.tolist()), orientation=matrix_to_quat(rotation))
         start = time.perf_counter_ns()
         backend.apply(setpoint, now_s)
@@ -216,7 +222,7 @@ def publish_commands(
         now_s = time.monotonic()
         if start_s is None and following.is_set():
             start_s = now_s
-        position_m, rotation = trajectory(0.0 if start_s is None else now_s - start_s)
+        position_m, rotation = tip_trajectory(0.0 if start_s is None else now_s - start_s)
         seq += 1
         position = tuple(position_m.tolist())
         sent[seq] = position

@@ -37,13 +37,14 @@ until that is settled, the gateway's time series excepted.
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import socket
 import sys
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
 from typing import Any, Literal
@@ -65,6 +66,7 @@ from teleop_core.messages import (
     TaskEvent,
     decode,
 )
+from teleop_core.rotations import quat_to_matrix
 from teleop_core.scaling import MotionScaler
 
 log = logging.getLogger(__name__)
@@ -128,6 +130,7 @@ class SceneHint:
 
     kind: Kind | None = None
     canvas_px: tuple[float, float] = CANVAS_PX
+    frame_rotation: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)  # the gateway's, w x y z
 
     def __post_init__(self) -> None:
         if self.kind is not None and self.kind not in KINDS:
@@ -139,6 +142,23 @@ class SceneHint:
 def scene_from_configs(configs: Mapping[str, Mapping[str, str]]) -> SceneHint:
     """The hint in configurations flattened as the recorder stores them (``config/follower/<id>``:
     ``{"plugin.name": "cursor2d", "plugin.config.canvas_width_px": "2560.0", ...}``)."""
+    rotation = _gateway_frame_rotation(configs)
+    hint = _scene_kind(configs)
+    return replace(hint, frame_rotation=rotation)
+
+
+def _gateway_frame_rotation(configs: Mapping[str, Mapping[str, str]]) -> tuple[float, float, float, float]:
+    for name, values in configs.items():
+        if name.startswith("config/gateway/") and "config.frame_rotation" in values:
+            try:
+                w, x, y, z = (float(c) for c in json.loads(values["config.frame_rotation"]))
+            except (TypeError, ValueError):
+                break
+            return (w, x, y, z)
+    return (1.0, 0.0, 0.0, 0.0)
+
+
+def _scene_kind(configs: Mapping[str, Mapping[str, str]]) -> SceneHint:
     for name, values in configs.items():
         if not name.startswith("config/follower/"):
             continue
@@ -299,7 +319,8 @@ class _Path:
 class _Undelayed:
     """One leader's undelayed samples through a ``MotionScaler`` of the viewer's own (module docstring)."""
 
-    def __init__(self) -> None:
+    def __init__(self, frame_rotation: tuple[float, float, float, float]) -> None:
+        self.frame_rotation = quat_to_matrix(frame_rotation)  # as the gateway maps leader motion
         self.scaler: MotionScaler | None = None
         self._history: deque[tuple[int, LeaderSample]] = deque(maxlen=HISTORY_LIMIT)
         self._last_seq = -1
@@ -319,7 +340,9 @@ class _Undelayed:
             self.scaler.set_scale(command.scale)
             return []
         # start where the follower was sent, from the very sample this command was made of
-        self.scaler = MotionScaler(command.scale, start_position=command.position)
+        self.scaler = MotionScaler(
+            command.scale, start_position=command.position, frame_rotation=self.frame_rotation
+        )
         replay = [(ns, s) for ns, s in self._history if s.seq >= command.leader_seq]
         self._history.clear()
         return [(s, ns, self.scaler.update(s.position, clutch=s.clutch)) for ns, s in replay]
@@ -473,11 +496,11 @@ class SessionView:
         if role == "leader" and isinstance(message, FollowerState):
             return  # the leader's feedback: the follower's state again, later; its path is drawn once
         if isinstance(message, LeaderSample):
-            undelayed = self._undelayed.setdefault(process_id, _Undelayed())
+            undelayed = self._undelayed.setdefault(process_id, _Undelayed(self.hint.frame_rotation))
             self._log_undelayed(process_id, undelayed.on_sample(message, log_ns))
         elif isinstance(message, FollowerCommand):
             self._commanded[message.leader] = process_id
-            undelayed = self._undelayed.setdefault(message.leader, _Undelayed())
+            undelayed = self._undelayed.setdefault(message.leader, _Undelayed(self.hint.frame_rotation))
             self._log_undelayed(message.leader, undelayed.on_command(message))
             entity = f"follower/{process_id}/command"
             self._add_commanded(process_id, entity, message, log_ns, message.position, COMMANDED)

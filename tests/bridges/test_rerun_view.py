@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import math
 import socket
 from collections.abc import Iterator
 from pathlib import Path
@@ -426,3 +428,23 @@ def test_view_is_a_telescale_subcommand() -> None:
     text = registry["view"].format_help()
     for option in ("FILE.mcap", "--save", "--spawn", "--connect", "--display-hz", "--session", "--config"):
         assert option in text, option
+
+
+def test_the_undelayed_path_turns_leader_motion_as_the_gateway_does(tmp_path: Path) -> None:
+    # the gateway maps the leader's +x to the follower's +y (a quarter turn about z)
+    quarter_turn_z = [math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4)]
+    hint = scene_from_configs(
+        {"config/gateway/gateway": {"config.frame_rotation": json.dumps(quarter_turn_z)}}
+    )
+    assert hint.frame_rotation == pytest.approx(tuple(quarter_turn_z))
+    first = sample(1, 0.0, (0.0, 0.0, 0.0))
+    messages: list[tuple[str, int, Message]] = [
+        (STATE, EPOCH_NS, state(1, 0.0, (500.0, 500.0, 0.0))),
+        (SAMPLE, EPOCH_NS + 1, first),
+        (COMMAND, EPOCH_NS + 2, command(1, first, 0.0, (500.0, 500.0, 0.0), 1.0)),
+        (SAMPLE, EPOCH_NS + 10, sample(2, 0.1, (10.0, 0.0, 0.0))),
+    ]
+    _, rrd = view_to_rrd(tmp_path / "r.rrd", messages, hint=hint, path_hz=1000.0)
+    np.testing.assert_allclose(
+        rrd.points("leader/leader/undelayed"), [[500.0, 500.0], [500.0, 510.0]], atol=1e-9
+    )
