@@ -56,9 +56,11 @@ import numpy as np
 # modeling package: put the repository first
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from loop_latency import cpu_s, loadavg
+
 from robots.base import Setpoint
 from robots.psm import kinematics
-from robots.psm.backend import TIP_LENGTH_M, PsmMujoco, home_joint_positions
+from robots.psm.backend import PsmMujoco, home_joint_positions
 from robots.psm.config import PsmMujocoConfig
 from robots.psm.ik import PsmIk
 from robots.psm.scene import TaskScene
@@ -84,7 +86,6 @@ TARGETS = {  # name: (limit, unit)
     "cpu_camera_on": (0.5, "core"),
 }
 MIN_RATE_HZ = 990.0
-_CLK_TCK = os.sysconf("SC_CLK_TCK")
 _STATS = re.compile(
     r"(?P<cycles>\d+) cycles in (?P<elapsed>[\d.]+) s \((?P<hz>[\d.]+) Hz\), (?P<missed>\d+) overran; "
     r"cycle late p50 (?P<late_p50>[\d.]+) p99 (?P<late_p99>[\d.]+) max (?P<late_max>[\d.]+) ms, "
@@ -95,54 +96,35 @@ _STATS = re.compile(
 HOME_POSE = kinematics.forward(home_joint_positions(SCENE))
 
 
-def trajectory(t_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """A smooth pose in the task box from the home pose: a 2 cm circle in 4 s, ±1 cm in depth, the
-    tool tilting ±0.3 rad."""
+def trajectory(t_s: float) -> np.ndarray:
+    """A smooth tool pose (4×4) in the task box from the home pose: a 2 cm circle in 4 s, ±1 cm in
+    depth, the tool tilting ±0.3 rad."""
     phase = 2 * math.pi * t_s / 4.0
     circle_m = np.array([0.02 * (math.cos(phase) - 1), 0.02 * math.sin(phase), 0.01 * math.sin(2 * phase)])
-    position_m = HOME_POSE[:3, 3] + circle_m
     tilt_rad = 0.3 * math.sin(2 * math.pi * t_s / 5.0)
     c, s = math.cos(tilt_rad), math.sin(tilt_rad)
     tilt = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])  # about the tool's x
-    return position_m, HOME_POSE[:3, :3] @ tilt
+    pose = np.eye(4)
+    pose[:3, :3] = HOME_POSE[:3, :3] @ tilt
+    pose[:3, 3] = HOME_POSE[:3, 3] + circle_m
+    return pose
 
 
 def tip_trajectory(t_s: float) -> tuple[np.ndarray, np.ndarray]:
     """``trajectory`` as the backend is commanded: the jaw tip's position (the IK works on the tool point)."""
-    position_m, rotation = trajectory(t_s)
-    return position_m + rotation[:, 2] * TIP_LENGTH_M, rotation
+    pose = trajectory(t_s)
+    return kinematics.jaw_tip(pose), pose[:3, :3]
 
 
-def _stats_us(values_s: np.ndarray) -> dict[str, float]:
-    us = np.asarray(values_s) * 1e6
+def _stats(values: np.ndarray, unit: float) -> dict[str, float]:
+    """Count, p50, p99 and max of ``values`` times ``unit`` (1e6: s to µs, 1e3: m to mm)."""
+    scaled = np.asarray(values) * unit
     return {
-        "n": int(us.size),
-        "p50": float(np.percentile(us, 50)),
-        "p99": float(np.percentile(us, 99)),
-        "max": float(us.max()),
+        "n": int(scaled.size),
+        "p50": float(np.percentile(scaled, 50)),
+        "p99": float(np.percentile(scaled, 99)),
+        "max": float(scaled.max()),
     }
-
-
-def _stats_mm(values_m: np.ndarray) -> dict[str, float]:
-    mm = np.asarray(values_m) * 1e3
-    return {
-        "n": int(mm.size),
-        "p50": float(np.percentile(mm, 50)),
-        "p99": float(np.percentile(mm, 99)),
-        "max": float(mm.max()),
-    }
-
-
-def reachable_configurations(n: int, seed: int) -> np.ndarray:
-    """Random joint values within the limits with the shaft end at least 45 mm from the RCM."""
-    rng = np.random.default_rng(seed)
-    table = kinematics.table()
-    out = []
-    while len(out) < n:
-        q = rng.uniform(table.lower, table.upper)
-        if kinematics.shaft_end_distance_m(q) >= table.rcm_min_distance_m:
-            out.append(q)
-    return np.array(out)
 
 
 def measure_ik(cycles: int, cold: int) -> dict:
@@ -150,7 +132,8 @@ def measure_ik(cycles: int, cold: int) -> dict:
     q = home_joint_positions(SCENE)
     times_s, iterations, position_error_m, rotation_error_rad, failed = [], [], [], [], 0
     for k in range(cycles):
-        position_m, rotation = trajectory(k / RATE_HZ)
+        pose = trajectory(k / RATE_HZ)
+        position_m, rotation = pose[:3, 3], pose[:3, :3]
         start = time.perf_counter_ns()
         result = ik.solve(position_m, rotation, q)
         times_s.append((time.perf_counter_ns() - start) * 1e-9)
@@ -161,7 +144,7 @@ def measure_ik(cycles: int, cold: int) -> dict:
         q = result.q
     cold_s, cold_position_m, cold_rotation_rad, cold_failed = [], [], [], 0
     home = home_joint_positions(SCENE)
-    for target_q in reachable_configurations(cold, seed=1):
+    for target_q in kinematics.random_reachable_configurations(cold, seed=1):
         position_m, rotation = ik.forward(target_q)
         start = time.perf_counter_ns()
         result = ik.solve(position_m, rotation, home)
@@ -170,15 +153,15 @@ def measure_ik(cycles: int, cold: int) -> dict:
         cold_rotation_rad.append(result.rotation_error_rad)
         cold_failed += not result.converged
     return {
-        "cycle_us": _stats_us(np.array(times_s)),
+        "cycle_us": _stats(np.array(times_s), 1e6),
         "cycle_iterations_mean": float(np.mean(iterations)),
         "cycle_iterations_max": int(np.max(iterations)),
         "cycle_not_converged": failed,
-        "cycle_position_error_mm": _stats_mm(np.array(position_error_m)),
+        "cycle_position_error_mm": _stats(np.array(position_error_m), 1e3),
         "cycle_rotation_error_rad_max": float(np.max(rotation_error_rad)),
-        "cold_us": _stats_us(np.array(cold_s)),
+        "cold_us": _stats(np.array(cold_s), 1e6),
         "cold_not_converged": cold_failed,
-        "cold_position_error_mm": _stats_mm(np.array(cold_position_m)),
+        "cold_position_error_mm": _stats(np.array(cold_position_m), 1e3),
         "cold_rotation_error_rad_p99": float(np.percentile(cold_rotation_rad, 99)),
     }
 
@@ -199,13 +182,7 @@ def measure_backend_cycle(cycles: int) -> dict:
             start = time.perf_counter_ns()
             backend.state()
             state_s.append((time.perf_counter_ns() - start) * 1e-9)
-    return {"apply_step_us": _stats_us(np.array(cycle_s)), "state_us": _stats_us(np.array(state_s))}
-
-
-def cpu_s(pid: int) -> float:
-    """utime + stime of a process (all its threads), in seconds."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / _CLK_TCK  # fields 14 and 15 of proc(5)
+    return {"apply_step_us": _stats(np.array(cycle_s), 1e6), "state_us": _stats(np.array(state_s), 1e6)}
 
 
 def publish_commands(
@@ -232,7 +209,7 @@ def publish_commands(
                 seq=seq,
                 t_s=now_s,
                 position=position,
-                orientation=tuple(float(c) for c in matrix_to_quat(rotation)),
+                orientation=matrix_to_quat(rotation),
                 engaged=True,
                 scale=1.0,
                 leader="bench",
@@ -315,7 +292,7 @@ def run_process(*, camera_hz: float, duration_s: float, work_dir: Path, interrup
         "loop": loop,
         "commands_sent": len(sent),
         "states": len(decoded),
-        "tracking_error_mm": _stats_mm(np.array(tracking_m)) if tracking_m else None,
+        "tracking_error_mm": _stats(np.array(tracking_m), 1e3) if tracking_m else None,
         "state_flags": flags,
         "camera_errors": text.count("camera off"),
         "log": str(log_path),
@@ -437,7 +414,7 @@ def main(*, duration_s: float, ik_cycles: int, cold: int, camera_hz: float, out:
                     "processor": platform.machine(),
                     "cpus": os.cpu_count(),
                 },
-                "loadavg": Path("/proc/loadavg").read_text().split()[:3],
+                "loadavg": loadavg(),
                 "config": {
                     "duration_s": duration_s,
                     "ik_cycles": ik_cycles,

@@ -5,8 +5,12 @@
 1. ``ReachTask.record`` per call (the PSM backend calls it every 1 kHz cycle with the measured
    tool tip as a numpy array and the board force), budget 5 µs (0.5 % of a cycle);
 2. ``FittsTask.record`` per call (tuple positions, as the cursor2d backend passes them), same budget;
-3. the ReachTask call that ends a 30 s trial at 1 kHz (30 000 log rows): the log read back, every
-   metric and the force penalty, all inside one control cycle, budget 20 ms.
+3. the ReachTask call that ends a 30 s trial at 1 kHz (30 000 log rows), which runs in the control
+   cycle under the runner's lock: only a snapshot of the trial and the next trial's targets, budget
+   0.2 ms (a fifth of a cycle);
+4. that trial's metrics (the log read back, every metric and the force penalty), computed when the
+   runner reads them after releasing its lock, budget 20 ms (once per trial; commands are applied
+   meanwhile).
 
 Per-call figures are the best of 5 runs of 30 000 calls; the trial end is the best of 5 trials.
 """
@@ -72,29 +76,37 @@ def fitts_record_us() -> float:
     return best_s / (ROWS - 1) * 1e6
 
 
-def reach_trial_end_ms() -> float:
+def reach_trial_end_ms() -> tuple[float, float]:
+    """The trial-ending call (in the lock) and the metrics read afterwards (off it), in ms."""
     rng = np.random.default_rng(0)
-    best_s = np.inf
+    best_end_s = best_metrics_s = np.inf
     for _ in range(REPEATS):
         task = ReachTask(ReachTaskConfig(), TaskScene())
         last_click = _reach_trial(task, rng)
         start = time.perf_counter()
         last_click()
-        best_s = min(best_s, time.perf_counter() - start)
-        assert any(event.kind == "trial_end" for event in task.take_events())
-    return best_s * 1e3
+        events = task.take_events()
+        ended = time.perf_counter()
+        (end,) = [event for event in events if event.kind == "trial_end"]
+        metrics = end.metrics
+        best_metrics_s = min(best_metrics_s, time.perf_counter() - ended)
+        best_end_s = min(best_end_s, ended - start)
+        assert "force_penalty" in metrics
+    return best_end_s * 1e3, best_metrics_s * 1e3
 
 
 def main() -> int:
+    end_ms, metrics_ms = reach_trial_end_ms()
     rows = [
         ("ReachTask.record, per call", reach_record_us(), 5.0, "µs"),
         ("FittsTask.record, per call", fitts_record_us(), 5.0, "µs"),
-        (f"ReachTask trial end, {ROWS} rows", reach_trial_end_ms(), 20.0, "ms"),
+        (f"ReachTask trial end in the lock, {ROWS} rows", end_ms, 0.2, "ms"),
+        (f"ReachTask trial metrics off the lock, {ROWS} rows", metrics_ms, 20.0, "ms"),
     ]
-    print(f"{'benchmark':40s} {'measured':>10s} {'budget':>8s}  ok")
+    print(f"{'benchmark':50s} {'measured':>10s} {'budget':>8s}  ok")
     for name, value, budget, unit in rows:
         print(
-            f"{name:40s} {value:8.3g} {unit:2s} {budget:6g} {unit:2s}  {'yes' if value <= budget else 'NO'}"
+            f"{name:50s} {value:8.3g} {unit:2s} {budget:6g} {unit:2s}  {'yes' if value <= budget else 'NO'}"
         )
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(

@@ -32,7 +32,7 @@ from collections import Counter
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, TYPE_CHECKING, Any
+from typing import IO, TYPE_CHECKING, Any, Literal
 
 import msgspec
 import zstandard
@@ -46,6 +46,7 @@ from teleop_core import keys
 from teleop_core.clock import Deadlines
 from teleop_core.messages import (
     ALL_MESSAGES,
+    FollowerState,
     GatewayStatus,
     M,
     MessageError,
@@ -55,7 +56,7 @@ from teleop_core.messages import (
     message_type_for_key,
 )
 from teleop_core.messages import Message as BusMessage
-from teleop_core.session import TrialCollector
+from teleop_core.session import TrialCollector, TrialRebuilder
 
 if TYPE_CHECKING:  # the recorder is handed a bus; reading a file needs no zenoh
     from teleop_core.bus import Bus, BusConfig
@@ -70,8 +71,18 @@ SCHEMA_PREFIX = "telescale."
 CHUNK_SIZE_BYTES = 1 << 20  # a chunk also closes on size; the recorder closes it on time too
 # what a damaged or truncated file raises from inside the mcap reader: a short read (EndOfFile), a
 # record cut in the middle (struct), a chunk whose data is cut or wrong (zstd, CRC: ValueError), a
-# file shorter than a footer (OSError from the seek to it)
-_DAMAGE = (McapError, struct.error, ValueError, zstandard.ZstdError, EOFError, OSError)
+# file shorter than a footer (OSError from the seek to it), a corrupt length field, which the reader
+# allocates before it reads (MemoryError; OverflowError past 2^63): a damaged file must never be a traceback
+_DAMAGE = (
+    McapError,
+    struct.error,
+    ValueError,
+    zstandard.ZstdError,
+    EOFError,
+    OSError,
+    MemoryError,
+    OverflowError,
+)
 _CUT = (EndOfFile, struct.error)  # what a file cut in the middle of a record raises
 # the recorder's queue inside Zenoh, taken every wake-up (0.1 s): room for a flood of about 650 k
 # messages/s; when full, Zenoh holds up the senders, it never drops
@@ -445,14 +456,19 @@ class _ConfigWatcher:
     """Asks the bus for the processes' configurations when a process appears, off the Zenoh threads.
 
     A query waits for its replies, which a Zenoh callback must never do, and which would hold up the
-    writer's flush cadence: so one small thread of its own does it and hands back what changed.
+    writer's flush cadence: so one small thread of its own does it and hands back what changed. It
+    sleeps until a process appears or it is closed (one event for both, so nothing polls), and is
+    joined before the session closes, so no query runs against a closed session.
     """
 
-    def __init__(self, bus: Bus, stop: threading.Event) -> None:
+    QUERY_TIMEOUT_S = 1.0
+
+    def __init__(self, bus: Bus) -> None:
         self._bus = bus
-        self._stop = stop
-        self._wanted = threading.Event()
-        self._wanted.set()  # the processes already there
+        self._wake = threading.Event()  # a process appeared, or close() was called
+        self._wake.set()  # the processes already there
+        self._closing = False
+        self._failed = False  # a failing query is logged once, not at every process that appears
         self._lock = threading.Lock()
         self._changed: dict[str, dict[str, str]] = {}
         self._written: dict[str, dict[str, str]] = {}
@@ -462,23 +478,46 @@ class _ConfigWatcher:
         self._bus.on_alive(self._on_alive)
         self._thread.start()
 
+    def close(self) -> None:
+        """Stop the thread and wait for it, up to a query's timeout (it may be in one)."""
+        self._closing = True
+        self._wake.set()
+        if self._thread.is_alive():
+            self._thread.join(self.QUERY_TIMEOUT_S + 1.0)
+            if self._thread.is_alive():
+                log.warning("recorder: the configuration query did not finish; closing without it")
+
     def _on_alive(self, who: str, appeared: bool) -> None:
         log.info("recorder: %s %s", who, "appeared" if appeared else "left")
         if appeared:
-            self._wanted.set()
+            self._wake.set()
 
     def _run(self) -> None:
-        while not self._stop.is_set():
-            if not self._wanted.wait(0.5):
-                continue
-            self._wanted.clear()
-            for who, description in self._bus.query_configs(timeout_s=1.0).items():
-                name, flat = f"config/{who}", flatten(description)
-                if self._written.get(name) != flat:
-                    log.info("recorder: configuration of %s", who)
-                    self._written[name] = flat
-                    with self._lock:
-                        self._changed[name] = flat
+        while True:
+            self._wake.wait()
+            self._wake.clear()  # before the check: a close() from here on sets it again
+            if self._closing:
+                return
+            self.query()
+
+    def query(self) -> None:
+        """Ask for the configurations once and keep what changed; a failure is logged (once), never raised."""
+        try:
+            found = self._bus.query_configs(timeout_s=self.QUERY_TIMEOUT_S)
+        # a Zenoh error (ZError; bus.py alone imports zenoh) must not end the thread silently:
+        # logged once, and the next process to appear tries again
+        except Exception as exc:
+            if not self._failed:
+                self._failed = True
+                log.warning("recorder: cannot query the configurations (%s); recording without them", exc)
+            return
+        for who, description in found.items():
+            name, flat = f"config/{who}", flatten(description)
+            if self._written.get(name) != flat:
+                log.info("recorder: configuration of %s", who)
+                self._written[name] = flat
+                with self._lock:
+                    self._changed[name] = flat
 
     def take(self) -> dict[str, dict[str, str]]:
         with self._lock:
@@ -489,24 +528,30 @@ class _ConfigWatcher:
 def run_recorder(config: RecorderConfig, bus: Bus, stop: threading.Event) -> Counter[str]:
     """Record the session until ``stop``; returns the messages written per topic."""
     session = config.bus.session
-    configs = _ConfigWatcher(bus, stop)
+    configs = _ConfigWatcher(bus)
     with RecordingWriter(config.out) as writer:
         started = datetime.datetime.now(datetime.UTC).isoformat(timespec="milliseconds")
         writer.add_metadata("session", {"session": session, "recorder_started_utc": started, **config.meta})
         take = bus.subscribe_queue(keys.session_all(session), QUEUE_CAPACITY)
         configs.start()
-        # the token says "recording": declared after the subscription, so whoever waits for it
-        # (the demo, a test) knows that what it publishes from then on is recorded
-        bus.declare_alive("recorder", config.recorder_id)
-        log.info("recording %s to %s", keys.session_all(session), config.out)
-        deadlines = Deadlines(1.0 / config.wake_s, time.monotonic())
-        flushed_s = time.monotonic()
-        while not stop.is_set():
-            deadlines.sleep_until_next(stop=stop)
-            _write(writer, take, configs)
-            if time.monotonic() - flushed_s >= config.flush_s:
-                writer.flush()
-                flushed_s = time.monotonic()
+        try:
+            # the token says "recording": declared after the subscription, so whoever waits for it
+            # (the demo, a test) knows that what it publishes from then on is recorded
+            bus.declare_alive("recorder", config.recorder_id)
+            log.info("recording %s to %s", keys.session_all(session), config.out)
+            deadlines = Deadlines(1.0 / config.wake_s, time.monotonic())
+            flushed_s = time.monotonic()
+            while not stop.is_set():
+                deadlines.sleep_until_next(stop=stop)
+                _write(writer, take, configs)
+                # half a wake-up early is on time: flushed_s is taken after that wake-up's work, so
+                # the wake-up flush_s later finds a little less than flush_s gone, and a strict test
+                # would close chunks a whole wake-up late (every 0.6 s instead of 0.5)
+                if time.monotonic() - flushed_s >= config.flush_s - config.wake_s / 2:
+                    writer.flush()
+                    flushed_s = time.monotonic()
+        finally:
+            configs.close()  # joined here, before the caller closes the session its query uses
         _write(writer, take, configs)
     total = sum(writer.counts.values())
     log.info("wrote %d messages on %d topics to %s", total, len(writer.counts), config.out)
@@ -528,26 +573,90 @@ def _write(writer: RecordingWriter, take: Callable[[], list[Arrival]], configs: 
 # ---------------------------------------------------------------------------------------------- trials
 
 
-def recorded_trials(path: Path | str, *, user: str | None = None) -> list[dict[str, float | int | str]]:
-    """The trials table of a recording, by the live demo's own ``TrialCollector``.
+def recorded_trials(
+    path: Path | str, *, user: str | None = None, source: Literal["recording", "events"] = "recording"
+) -> list[dict[str, float | int | str]]:
+    """The trials table of a recording, with the live task's metric code or its own metrics.
 
-    The task events and gateway status go to the collector in log-time order (the order the
-    recorder received them), as they went to the live one in the order the demo received them.
-    ``user`` defaults to the ``user`` of the recording's session metadata.
+    ``source="recording"`` recomputes every trial from the recorded follower states and clicks
+    (``TrialRebuilder``, the task's units from the follower's backend in the metadata), so a
+    salvaged file gives its finished trials even without their trial_end events; a trial cut off
+    before its last click is logged and left out. ``source="events"`` gives the follower's own
+    trial_end metrics, by the live demo's ``TrialCollector``. Either way the messages go in log-time
+    order (the order the recorder received them). ``user`` defaults to the ``user`` of the
+    recording's session metadata.
     """
     path = Path(path)
-    user = user or read_metadata(path).get("session", {}).get("user")
+    meta = read_metadata(path)
+    user = user or meta.get("session", {}).get("user")
     if not user:
         raise RecordingError(
             f"{path}: the recording names no participant (no user in its metadata); pass --user NAME"
         )
-    collector = TrialCollector(user)
+    if source == "events":
+        collector = TrialCollector(user)
+        for message in read_messages(path):
+            if message.message_type is TaskEvent:
+                collector.on_event(_decode(path, message, TaskEvent))
+            elif message.message_type is GatewayStatus:
+                collector.on_status(_decode(path, message, GatewayStatus))
+        return collector.rows
+    dims, length_per_unit, with_force = _task_units(path, _follower_backend(path, meta))
+    rebuilder = TrialRebuilder(
+        user, dims=dims, length_per_unit=length_per_unit, with_force_penalty=with_force
+    )
     for message in read_messages(path):
-        if message.message_type is TaskEvent:
-            collector.on_event(_decode(path, message, TaskEvent))
-        elif message.message_type is GatewayStatus:
-            collector.on_status(_decode(path, message, GatewayStatus))
-    return collector.rows
+        message_type = message.message_type
+        # the follower's own states only: the leader's feedback repeats them, delayed
+        if message_type is FollowerState and not _is_follower_state(message.topic):
+            continue
+        if message_type in (TaskEvent, GatewayStatus, FollowerState):
+            rebuilder.feed(message.log_time_ns / 1e9, _decode(path, message, message_type))
+    return rebuilder.finish()
+
+
+def _is_follower_state(topic: str) -> bool:
+    parts = topic.split("/")
+    return len(parts) == 5 and parts[2] == "follower" and parts[4] == "state"
+
+
+def _follower_backend(path: Path, meta: Mapping[str, Mapping[str, str]]) -> str:
+    """The follower's backend name: from its configuration in the metadata, else from its states."""
+    names = {
+        record["plugin.name"]
+        for name, record in meta.items()
+        if name.startswith("config/follower/") and "plugin.name" in record
+    }
+    if len(names) > 1:
+        raise RecordingError(
+            f"{path}: the recording has followers of several backends ({', '.join(sorted(names))}), so its "
+            "trials cannot be recomputed with one task's units; use --from events"
+        )
+    if names:
+        return names.pop()
+    # a file whose follower configuration never reached the recorder: only the 3D task reports a
+    # contact force in its states
+    for message in read_messages(path):
+        if message.message_type is FollowerState and _is_follower_state(message.topic):
+            state = _decode(path, message, FollowerState)
+            return "psm-mujoco" if state.contact_force_n is not None else "cursor2d"
+    raise RecordingError(f"{path}: the recording holds no follower state, so no trial can be recomputed")
+
+
+def _task_units(path: Path, backend: str) -> tuple[int, float, bool]:
+    """(coordinates, metric length per task unit, force penalty?) of the task ``backend`` runs."""
+    if backend == "cursor2d":
+        from robots.cursor2d.task import FittsTask
+
+        return 2, FittsTask.metric_length_per_unit, "contact_force_n" in FittsTask.extra_columns
+    if backend == "psm-mujoco":
+        from robots.psm.task import ReachTask
+
+        return 3, ReachTask.metric_length_per_unit, "contact_force_n" in ReachTask.extra_columns
+    raise RecordingError(
+        f"{path}: cannot recompute the trials of a {backend!r} follower (known: cursor2d, psm-mujoco); "
+        "use --from events for the follower's own metrics"
+    )
 
 
 def _decode(path: Path, message: RecordedMessage, message_type: type[M]) -> M:

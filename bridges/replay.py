@@ -4,7 +4,8 @@
 and follower (another delay, scale policy or backend); ``bus.session`` re-keys every topic of the
 recording into that session. Each message is published when it falls due, at
 ``start + (log time − first log time) / speed``, sleeping to that absolute deadline; a replay
-that falls behind publishes what is overdue at once and keeps the original spacing after that.
+that falls behind publishes what is overdue at once, back to back, until it has caught up with
+those deadlines (the deadlines never move, so the spacing of the burst is not the original one).
 """
 
 from __future__ import annotations

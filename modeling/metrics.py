@@ -55,6 +55,7 @@ def trial_metrics(
     *,
     target_width: float = 40.0,
     simpson: SimpsonRule = "cartwright",
+    normal: tuple[float, float, float] | np.ndarray = (0.0, 0.0, 1.0),
 ) -> TrialMetrics:
     """Metrics of one trial from its log of N rows and its K target centres.
 
@@ -63,7 +64,10 @@ def trial_metrics(
     ``targets`` (K, 2) or (K, 3) like ``position``, with K ≥ number of clicks, target k being the
     goal after click k − 1; ``target_width`` in the units of ``position``. ``simpson``
     chooses how OSD is integrated over an even number of samples: ``"cartwright"`` (SciPy ≥ 1.11)
-    or ``"avg"`` (older SciPy's ``even='avg'``); the published tables differ per user. With a
+    or ``"avg"`` (older SciPy's ``even='avg'``); the published tables differ per user. ``normal``
+    is the task surface's normal in the frame of ``position`` (any length or sign; for the PSM task
+    the board's, +z of the RCM frame); only 3-D trials use it, to tell a miss above the surface
+    from one beside the movement (see ``_effective_width``). With a
     single movement the end points have no spread, so We = 0 and IDe and throughput are inf; a
     segment of a single row (two clicks on consecutive rows) has no path, so its translation
     efficiency is inf.
@@ -71,6 +75,7 @@ def trial_metrics(
     time_s, position, click, clutch, targets = _validated(
         time_s, position, click, clutch, targets, target_width, simpson
     )
+    surface = _surface_basis(normal)
     clicks = np.flatnonzero(click)
     start, end = clicks[:-1], clicks[1:]
     goals = targets[1 : clicks.size]
@@ -79,7 +84,7 @@ def trial_metrics(
     movement_time_s = time_s[end] - time_s[start]
     distance = np.linalg.norm(end_point - start_point, axis=1)
     error = np.linalg.norm(end_point - goals, axis=1)
-    effective_width = _effective_width(start_point, end_point, goals)
+    effective_width = _effective_width(start_point, end_point, goals, surface)
     effective_distance = float(distance.mean())
     with np.errstate(divide="ignore"):  # We = 0 (a single movement): IDe and throughput are inf
         effective_difficulty = float(np.log2(np.divide(effective_distance, effective_width) + 1.0))
@@ -137,22 +142,54 @@ def force_penalty(time_s: np.ndarray, force_n: np.ndarray) -> float:
     return float(np.trapezoid(force_n, time_s) / (time_s[-1] - time_s[0]))
 
 
-def _effective_width(start: np.ndarray, end: np.ndarray, goals: np.ndarray) -> float:
-    # End-point scatter in a frame centred on each goal, x' along the start → goal direction u, so
-    # movements in different directions pool into one spread (population std, as published). The
-    # rest of the deviation Δ is taken as u × Δ: in 2-D its z is the published y', in 3-D it is a
-    # vector tied to no fixed axis, so a planar trial gives its 2-D value in any orientation.
-    toward, deviation = _in_3d(goals - start), _in_3d(end - goals)
-    # u from its angles as the published script did, which keeps the 2-D values to the last bit
-    # (z = 0 gives elevation 0: cos 1 and sin 0 exactly)
+def _effective_width(start: np.ndarray, end: np.ndarray, goals: np.ndarray, surface: np.ndarray) -> float:
+    """4.133·√(σx'² + σy'² + σz'²) of the end points, each in a frame centred on its goal.
+
+    x' = u, the start → goal direction; y' = n × u normalised, to the left of the movement seen
+    from above the task surface (normal n); z' = u × y', "up" tilted back with u. The published
+    definition is bivariate (σx'² + σy'²), and in 2-D this frame is its frame (z' = +z, Δz = 0).
+    Tying y' and z' to n, not to the miss Δ, treats every direction across the movement alike:
+    a miss of the same size, constant from movement to movement, adds no spread whether it is
+    to the left of each movement (as in the published frame) or above the surface. (u × Δ, used
+    before, is a vector that turns with u for a miss straight up, so a constant miss above the
+    targets of a ring counted as the full scatter 4.133·δ while the same miss to the left
+    counted as none.) ``surface`` holds two axes in the surface and n as rows.
+    """
+    # Coordinates in the surface's basis (exact for the default n = +z: the identity), then u
+    # from its angles as the published script did, which keeps the 2-D values to the last bit
+    # (z = 0 gives elevation 0: cos 1 and sin 0 exactly). The angles also define y' and z' without
+    # dividing by |n × u|, which vanishes for a movement along n (any frame about u is then as good).
+    toward, deviation = _in_3d(goals - start) @ surface.T, _in_3d(end - goals) @ surface.T
     azimuth = np.arctan2(toward[:, 1], toward[:, 0])
     elevation = np.arctan2(toward[:, 2], np.hypot(toward[:, 0], toward[:, 1]))
-    horizontal = np.cos(elevation)
-    unit = np.column_stack((horizontal * np.cos(azimuth), horizontal * np.sin(azimuth), np.sin(elevation)))
-    along = (unit * deviation).sum(axis=1)
-    # one component at a time: var(axis=0) would sum in another order than the published 1-D var
-    across_variance = sum(component.var() for component in np.cross(unit, deviation).T)
-    return float(_EFFECTIVE_WIDTH_FACTOR * np.sqrt(along.var() + across_variance))
+    cos_az, sin_az, cos_el, sin_el = np.cos(azimuth), np.sin(azimuth), np.cos(elevation), np.sin(elevation)
+    unit = np.column_stack((cos_el * cos_az, cos_el * sin_az, sin_el))
+    left = np.column_stack((-sin_az, cos_az, np.zeros_like(azimuth)))  # n × u / |n × u|
+    up = np.column_stack((-sin_el * cos_az, -sin_el * sin_az, cos_el))  # u × left
+    # one coordinate at a time, each a sum of products: var(axis=0) or a matrix product would sum
+    # in another order than the published 1-D formulas
+    variances = [(axis * deviation).sum(axis=1).var() for axis in (unit, left, up)]
+    return float(_EFFECTIVE_WIDTH_FACTOR * np.sqrt(sum(variances)))
+
+
+def _surface_basis(normal: tuple[float, float, float] | np.ndarray) -> np.ndarray:
+    """Rows a, b, n̂: a right-handed orthonormal basis with n̂ = normal / |normal|.
+
+    Duff et al., "Building an orthonormal basis, revisited" (JCGT 2017). Where a and b point in the
+    surface does not change We (it only shifts every azimuth alike); this construction is chosen
+    because it is exactly the identity for n = +z, so 2-D trials are untouched to the last bit.
+    """
+    normal = np.asarray(normal, dtype=float)
+    if normal.shape != (3,) or not np.isfinite(normal).all() or not np.any(normal):
+        shown = normal.tolist() if normal.size <= 9 else f"an array of shape {normal.shape}"
+        raise ValueError(
+            f"normal: expected a finite nonzero 3-vector (the task surface's normal), got {shown}"
+        )
+    x, y, z = normal / np.linalg.norm(normal)
+    sign = 1.0 if z >= 0 else -1.0
+    a = -1.0 / (sign + z)
+    b = x * y * a
+    return np.array([[1.0 + sign * x * x * a, sign * b, -sign * x], [b, sign + y * y * a, -y], [x, y, z]])
 
 
 def _in_3d(points: np.ndarray) -> np.ndarray:

@@ -7,7 +7,9 @@ time in (``now_s``) so that the same classes run in live processes and in simula
 
 from __future__ import annotations
 
+import functools
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal
 
@@ -50,13 +52,24 @@ class CameraFrame:
 
 @dataclass(frozen=True)
 class TaskOccurrence:
-    """A task event as the backend reports it; the runner stamps and publishes it."""
+    """A task event as the backend reports it; the runner stamps and publishes it.
+
+    A trial_end's metrics take milliseconds to compute (10–16 ms for a 30 s trial at 1 kHz), too long
+    for the control cycle and the runner's lock in which the task reports it. So the task gives
+    ``finish``, a call on a snapshot of the trial, and ``metrics`` calls it on first read: the
+    runner takes occurrences under its lock and reads their metrics after releasing it.
+    """
 
     kind: TaskEventKind
     trial: int
     targets: tuple[tuple[float, float, float], ...] = ()
     position: tuple[float, float, float] | None = None
-    metrics: dict[str, float] = field(default_factory=dict)
+    finish: Callable[[], dict[str, float]] | None = field(default=None, repr=False, compare=False)
+
+    @functools.cached_property
+    def metrics(self) -> dict[str, float]:
+        """The trial's metrics (trial_end), computed once, on first read; {} for other kinds."""
+        return {} if self.finish is None else self.finish()
 
 
 class FollowerBackend(ABC):

@@ -4,9 +4,10 @@ A trial is a sequence of targets. The operator clicks when it judges the instrum
 current target and the click moves on to the next one, so the target error measures how far it
 was. Like the authors' game the log starts at the first click, and when the trial's last target is
 clicked its metrics come from ``modeling.metrics.trial_metrics``, the code that recomputes the
-published tables. The 2D Fitts task (``robots.cursor2d.task``) and the 3D reach task
-(``robots.psm.task``) differ only in their targets, units and extra log columns. Pure logic: the
-time is passed in.
+published tables; they are computed when the trial_end occurrence's ``metrics`` is first read (the
+runner reads them off its lock, see ``robots.base.TaskOccurrence``). The 2D Fitts task
+(``robots.cursor2d.task``) and the 3D reach task (``robots.psm.task``) differ only in their
+targets, units and extra log columns. Pure logic: the time is passed in.
 """
 
 from __future__ import annotations
@@ -156,20 +157,28 @@ class TargetTask(ABC):
             )
         )
         if self.clicks_in_trial == self.n_targets:
-            self._events.append(TaskOccurrence("trial_end", self.trial, metrics=self._metrics()))
+            # Only a snapshot here, since this runs in the control cycle under the runner's lock: the
+            # finished log (``_start_trial`` gives the next trial a new one, so nothing appends to it
+            # again) and the targets (replaced, never written to). The metrics, ~10 ms for a 30 s
+            # trial, are computed when the occurrence's ``metrics`` is first read, off the lock.
+            log, targets = self._log, self.targets
+            self._events.append(
+                TaskOccurrence("trial_end", self.trial, finish=lambda: self._metrics(log, targets))
+            )
             self._start_trial()
 
-    def _metrics(self) -> dict[str, float]:
-        log = self._log.to_array()
+    def _metrics(self, row_log: RowLog, targets: np.ndarray) -> dict[str, float]:
+        """A finished trial's metrics, from its log and targets; uses nothing that changes after it."""
+        log = row_log.to_array()
         time_s = log[:, TIME] - log[0, TIME]
         to_metric = self.metric_length_per_unit
-        dims = self.targets.shape[1]
+        dims = targets.shape[1]
         metrics = trial_metrics(
             time_s,
             log[:, POSITION][:, :dims] * to_metric,
             log[:, CLICK] != 0,
             log[:, ENGAGED] != 0,
-            self.targets * to_metric,
+            targets * to_metric,
             target_width=2 * self.target_radius * to_metric,
         )
         row = {key: float(value) for key, value in metrics.as_row().items()}

@@ -27,7 +27,9 @@ python3 -c 'import sys; sys.exit(sys.version_info < (3, 11))' || { echo "setup: 
 .venv/bin/python -m pip install -q -e '.[test]'
 # the independent MCAP reader (@mcap/core) that tests/bridges/test_recording_interop.py runs
 if command -v npm >/dev/null 2>&1; then
-    npm ci --prefix tests/interop --no-audit --no-fund --loglevel=error >/dev/null
+    # not fatal (e.g. offline): everything else works, and the interop test says what is missing
+    npm ci --prefix tests/interop --no-audit --no-fund --loglevel=error >/dev/null ||
+        echo "setup: 'npm ci' in tests/interop failed: the MCAP interoperability test will fail (rerun setup online)" >&2
 else
     echo "setup: npm not found: the MCAP interoperability test will fail (install nodejs and npm)" >&2
 fi

@@ -15,6 +15,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Collection
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -73,10 +74,17 @@ def telescale_command(*args: str) -> list[str]:
 
 
 class ProcessGroup:
-    """Child processes that are all stopped (SIGTERM, then SIGKILL) when the group closes."""
+    """Child processes that are all stopped (SIGTERM, then SIGKILL) when the group closes.
 
-    def __init__(self) -> None:
+    The processes named in ``last`` are stopped only once the others have exited and ``settle_s``
+    has passed: a recorder, so that what the others sent up to their end (the last states, a
+    trial_end or task_done in flight) reaches it before it closes its file.
+    """
+
+    def __init__(self, *, last: Collection[str] = (), settle_s: float = 0.5) -> None:
         self.processes: dict[str, subprocess.Popen[bytes]] = {}
+        self._last = frozenset(last)
+        self._settle_s = settle_s
 
     def start(self, name: str, command: list[str]) -> subprocess.Popen[bytes]:
         log.info("starting %s: %s", name, " ".join(command[2:]))
@@ -86,18 +94,27 @@ class ProcessGroup:
     def dead(self) -> dict[str, int]:
         return {name: p.returncode for name, p in self.processes.items() if p.poll() is not None}
 
-    def close(self, timeout_s: float = 5.0) -> None:
-        for process in self.processes.values():
+    def stop(self, names: Collection[str], timeout_s: float = 5.0) -> None:
+        """SIGTERM the named processes together, wait for them, and SIGKILL any still there after ``timeout_s``."""
+        chosen = {name: process for name, process in self.processes.items() if name in names}
+        for process in chosen.values():
             if process.poll() is None:
                 process.send_signal(signal.SIGTERM)
         deadline = time.monotonic() + timeout_s
-        for name, process in self.processes.items():
+        for name, process in chosen.items():
             try:
                 process.wait(max(deadline - time.monotonic(), 0.1))
             except subprocess.TimeoutExpired:
                 log.warning("%s did not stop within %.0f s; killing it", name, timeout_s)
                 process.kill()
                 process.wait()
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        self.stop([name for name in self.processes if name not in self._last], timeout_s)
+        last = [name for name in self.processes if name in self._last]
+        if any(self.processes[name].poll() is None for name in last):
+            time.sleep(self._settle_s)  # what the others sent last is still on its way to these
+        self.stop(last, timeout_s)
 
     def __enter__(self) -> ProcessGroup:
         return self
@@ -167,7 +184,8 @@ def run_demo(config: DemoConfig, *, out: Path | None = None) -> int:
     stop_signal = threading.Event()
     previous = signal.signal(signal.SIGTERM, lambda *_: stop_signal.set())
     try:
-        with open_bus(hub) as bus, ProcessGroup() as group:
+        # the recorder is stopped last, once the roles have exited: it records to their very end
+        with open_bus(hub) as bus, ProcessGroup(last={"recorder"}) as group:
             bus.subscribe(keys.task_events(session), on_event)
             bus.subscribe(keys.gateway_status(session), on_status)
             if config.record is not None and not _start_recorder(config, group, bus, common, stop_signal):

@@ -4,16 +4,19 @@ When no command has arrived for ``watchdog_s`` the follower holds where it is. W
 back, the follower re-bases on them: it keeps the offset between where it is and what the first
 new command asks, so a hold (a dead gateway, a lost stretch of the stream) never ends in a jump.
 A command older than one already applied from the same sender (a duplicate, or reordered on the
-way) is rejected: setpoints are latest-wins. Pure and clock-injected, like the gateway core.
+way) is rejected: setpoints are latest-wins. Task events are taken in two steps, numbered under
+the runner's lock and built after it (``PendingEvent``), as a trial's metrics take milliseconds.
+Pure and clock-injected, like the gateway core.
 """
 
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 
 import numpy as np
 
-from robots.base import FollowerBackend, Setpoint
+from robots.base import FollowerBackend, Setpoint, TaskOccurrence
 from teleop_core.messages import FollowerCommand, FollowerState, TaskEvent
 from teleop_core.rejects import RejectCounter
 
@@ -39,6 +42,10 @@ class FollowerCore:
         self.watchdog_s = watchdog_s
         self.max_speed = max_speed
         self.rejects = RejectCounter(f"follower {sender}")
+        # Reset even a backend just built (PsmMujoco builds its task and simulation in __init__, so
+        # that a configuration it cannot use fails there): the contract is that the runner resets,
+        # and a second build costs ~2 ms once at start-up, less than a runner that must know which
+        # backends come fresh.
         backend.reset(now_s)
         self.holding = True  # until the first command
         self._offset = np.zeros(3)
@@ -141,20 +148,38 @@ class FollowerCore:
                 self.watchdog_s * 1e3,
             )
 
-    def take_events(self, now_s: float) -> list[TaskEvent]:
+    def take_events(self, now_s: float) -> list[PendingEvent]:
+        """The backend's task events since the last call, numbered and stamped ``now_s``.
+
+        Cheap, for under the runner's lock; ``PendingEvent.build`` then makes each message, outside
+        it, since that computes a trial_end's metrics (milliseconds).
+        """
         events = []
         for occurrence in self.backend.take_events():
             self._seq["event"] += 1
-            events.append(
-                TaskEvent(
-                    sender=self.sender,
-                    seq=self._seq["event"],
-                    t_s=now_s,
-                    kind=occurrence.kind,
-                    trial=occurrence.trial,
-                    targets=occurrence.targets,
-                    position=occurrence.position,
-                    metrics=occurrence.metrics,
-                )
-            )
+            events.append(PendingEvent(self.sender, self._seq["event"], now_s, occurrence))
         return events
+
+
+@dataclass(frozen=True)
+class PendingEvent:
+    """A task event numbered and stamped in the control cycle, its message not built yet."""
+
+    sender: str
+    seq: int
+    t_s: float
+    occurrence: TaskOccurrence
+
+    def build(self) -> TaskEvent:
+        """The message; reading a trial_end's metrics computes them, so call it off the lock."""
+        occurrence = self.occurrence
+        return TaskEvent(
+            sender=self.sender,
+            seq=self.seq,
+            t_s=self.t_s,
+            kind=occurrence.kind,
+            trial=occurrence.trial,
+            targets=occurrence.targets,
+            position=occurrence.position,
+            metrics=occurrence.metrics,
+        )

@@ -133,7 +133,9 @@ class GatewayStatus(Message, kw_only=True):
 
 
 class CameraImage(Message, kw_only=True):
-    """One compressed camera frame (the fields of Foxglove's ``CompressedImage``; ``data`` is base64)."""
+    """One compressed camera frame, modelled on Foxglove's ``CompressedImage``: ``format`` and ``data``
+    (base64 here) as there, but no ``timestamp`` (``t_s`` is the sender's monotonic clock) or ``frame_id``
+    (``camera`` names it), and ``width``/``height`` added."""
 
     camera: Id
     format: Literal["jpeg", "png"]

@@ -14,11 +14,13 @@ instrument touches, and a target on the board must be reachable without driving 
 Bad input neither crashes the follower nor makes the arm jump. A target outside the task box is
 clamped to it (flag ``clamped``; the box lies inside the reachable set); a non-finite setpoint is
 rejected and the last one kept (``rejected``); an IK that does not converge (an orientation beyond
-the wrist's limits) holds the last good configuration (``ik_failed``, logged once per episode);
-and since the joint setpoints move at most at the joints' speed limits (``joint_speed_limited``),
-even an orientation that jumps is followed smoothly. ``joint_limit`` says the IK's solution has a
-joint at its limit, ``rcm_limit`` that the insertion is at the minimum that keeps the shaft's end
-45 mm from the RCM (``PsmIk`` raises the insertion's lower limit to enforce it).
+the wrist's limits) holds the last good configuration (``ik_failed``, logged once per episode),
+and a target near the failed one is not solved again for up to 50 cycles, so holding such a pose
+costs no more than following; and since the joint setpoints move at most at the joints' speed
+limits (``joint_speed_limited``), even an orientation that jumps is followed smoothly.
+``joint_limit`` says the IK's solution has a joint at its limit, ``rcm_limit`` that the insertion
+is at the minimum that keeps the shaft's end 45 mm from the RCM (``PsmIk`` raises the insertion's
+lower limit to enforce it).
 """
 
 from __future__ import annotations
@@ -45,9 +47,15 @@ ARM_JOINTS = tuple(link.joint for link in kinematics.table().links)
 JAW_RATE_RAD_S = math.radians(720.0)
 MAX_SUBSTEPS = 5  # physics steps per cycle after an overrun; a longer stall is not caught up
 CAMERA = "endoscope"
-TIP_LENGTH_M = kinematics.table().jaw_tip_length_m  # along the tool frame's z
 FLAGS = ("clamped", "rejected", "ik_failed", "joint_limit", "rcm_limit", "joint_speed_limited")
 _LIMIT_TOLERANCE = 1e-9  # rad or m: a joint this close to a limit is at it
+# After a failed IK, a target this close to the failed one is taken to fail too and not solved again,
+# for up to RETRY_CYCLES cycles: a leader holding an unreachable pose (with a hand's tremor) would
+# otherwise cost a warm and a cold solve every cycle (3× a normal cycle: the loop overran). The
+# retry bounds how long a target that became reachable, within this of the failed one, is held.
+_RETRY_POSITION_M = 1e-3
+_RETRY_ROTATION_RAD = 0.02
+RETRY_CYCLES = 50
 _CURRENT_RGBA = (0.1, 0.85, 0.2, 0.9)
 _NEXT_RGBA = (0.95, 0.75, 0.1, 0.6)
 _LATER_RGBA = (0.7, 0.7, 0.7, 0.35)
@@ -70,7 +78,7 @@ def home_joint_positions(scene: TaskScene) -> np.ndarray:
     """The start: the jaw tip at the task box's centre, the wrist straight (the shaft aims at it)."""
     center_m = np.asarray(scene.box_center_m, dtype=float)
     # with the wrist straight the tip is on the shaft's line, this far past the wrist-pitch axis
-    past_wrist_m = kinematics.table().links[5].a + TIP_LENGTH_M
+    past_wrist_m = kinematics.table().links[5].a + kinematics.table().jaw_tip_length_m
     q = np.zeros(kinematics.N_JOINTS)
     q[:3] = kinematics.outer_joints_for(center_m * (1.0 - past_wrist_m / np.linalg.norm(center_m)))
     return q
@@ -99,8 +107,7 @@ class PsmMujoco(FollowerBackend):
         self._target_geom = [int(body.geomadr[0]) for body in targets]
         self._parked_m = [self.model.body_pos[body.id].copy() for body in targets]
         self._joint_lower, self._joint_upper = table.lower, table.upper
-        self._box_lower_m = tuple(self.scene.box_lower_m.tolist())
-        self._box_upper_m = tuple(self.scene.box_upper_m.tolist())
+        self._tip_length_m = table.jaw_tip_length_m  # the inverse of kinematics.jaw_tip, per solve
         self._speed_limit = self.ik.model.velocityLimit.copy()  # rad/s and m/s, from the URDF
         self._wrench = np.zeros(6)
         self._delta = np.zeros(kinematics.N_JOINTS)
@@ -127,8 +134,8 @@ class PsmMujoco(FollowerBackend):
         mujoco.mj_forward(self.model, self.data)
         self._q_ik = q.copy()  # the last good IK solution: the next solve's warm start
         self._q_cmd = q.copy()  # the joint setpoints the actuators track
-        tool_m, rotation = self.ik.forward(q)
-        position_m = tool_m + rotation[:, 2] * TIP_LENGTH_M
+        pose = kinematics.forward(q)
+        position_m, rotation = kinematics.jaw_tip(pose), pose[:3, :3].copy()
         self._target_m = position_m
         self._target_rotation = rotation
         self._target_changed = False
@@ -144,6 +151,8 @@ class PsmMujoco(FollowerBackend):
         self._force_n = np.zeros(3)
         self._flags = dict.fromkeys(FLAGS, False)
         self._ik_failed_cycles = 0
+        self._failed_target: tuple[np.ndarray, np.ndarray] | None = None  # the last target the IK failed
+        self._cycles_since_solve = 0
         self._geom_rgba = self.model.geom_rgba.copy()
         self._shown: tuple[int, int] | None = None
         self._show_targets()
@@ -162,13 +171,7 @@ class PsmMujoco(FollowerBackend):
             self._flags["rejected"] = True
             return self._applied
         self._flags["rejected"] = False
-        # the scene's clamp_to_box on three floats: a fifth of its cost, and this runs for every command
-        (x, y, z), lower, upper = setpoint.position, self._box_lower_m, self._box_upper_m
-        position_m = (
-            min(max(x, lower[0]), upper[0]),
-            min(max(y, lower[1]), upper[1]),
-            min(max(z, lower[2]), upper[2]),
-        )
+        position_m = self.scene.clamp_to_box(setpoint.position)
         self._flags["clamped"] = position_m != tuple(setpoint.position)
         self._target_m = np.array(position_m)
         self._target_rotation = rotation
@@ -190,27 +193,18 @@ class PsmMujoco(FollowerBackend):
         return self._applied
 
     def step(self, dt_s: float, now_s: float) -> None:
+        self._cycles_since_solve += 1
         if self._target_changed:  # an unchanged target has the same solution: no IK while idle
             self._target_changed = False
-            self._solve()
-        # the setpoints move toward the solution no faster than the joints may: never a jump
-        max_step = self._speed_limit * dt_s
-        delta = np.subtract(self._q_ik, self._q_cmd, out=self._delta)
-        self._flags["joint_speed_limited"] = bool((np.abs(delta) > max_step).any())
-        # np.clip's Python wrapper costs more than these two ufuncs together
-        np.minimum(delta, max_step, out=delta)
-        self._q_cmd += np.maximum(delta, -max_step, out=delta)
-        jaw_step_rad = JAW_RATE_RAD_S * dt_s
-        self._jaw_cmd_rad += min(max(self._jaw_target_rad - self._jaw_cmd_rad, -jaw_step_rad), jaw_step_rad)
-        self.data.ctrl[self._arm_ctrl] = self._q_cmd
-        self.data.ctrl[self._jaw_ctrl] = self._jaw_cmd_rad
-
+            if not self._fails_again():
+                self._solve()
         timestep_s = self._timestep_s
         self._owed_s += dt_s
         # rounded: a cycle of 0.999 ms is one step; the physics keeps to the wall clock on average
         n_steps = min(int(self._owed_s / timestep_s + 0.5), MAX_SUBSTEPS)
         self._owed_s = min(self._owed_s - n_steps * timestep_s, timestep_s)
-        if n_steps:
+        if n_steps:  # else the physics stands still this cycle, and so do the setpoints
+            self._move_setpoints(n_steps * timestep_s)
             mujoco.mj_step(self.model, self.data, nstep=n_steps)
             # mj_step leaves the poses of before its last integration: bring them to the new joints
             mujoco.mj_kinematics(self.model, self.data)
@@ -228,6 +222,21 @@ class PsmMujoco(FollowerBackend):
         )
         if clicks:
             self._show_targets()
+
+    def _move_setpoints(self, moved_s: float) -> None:
+        """Move the joint and jaw setpoints toward their targets, as far as their speed limits allow in
+        ``moved_s``: the time the physics advances, not the cycle's dt_s (after a stall the physics
+        catches up at most MAX_SUBSTEPS steps, and the joints must not move faster to make up)."""
+        max_step = self._speed_limit * moved_s
+        delta = np.subtract(self._q_ik, self._q_cmd, out=self._delta)
+        self._flags["joint_speed_limited"] = bool((np.abs(delta) > max_step).any())
+        # np.clip's Python wrapper costs more than these two ufuncs together
+        np.minimum(delta, max_step, out=delta)
+        self._q_cmd += np.maximum(delta, -max_step, out=delta)
+        jaw_step_rad = JAW_RATE_RAD_S * moved_s
+        self._jaw_cmd_rad += min(max(self._jaw_target_rad - self._jaw_cmd_rad, -jaw_step_rad), jaw_step_rad)
+        self.data.ctrl[self._arm_ctrl] = self._q_cmd
+        self.data.ctrl[self._jaw_ctrl] = self._jaw_cmd_rad
 
     def state(self) -> BackendState:
         tip_m = self.data.site_xpos[self._tip]
@@ -271,8 +280,22 @@ class PsmMujoco(FollowerBackend):
         if self._camera is not None:
             self._camera.close()
 
+    def _fails_again(self) -> bool:
+        """Whether the target is near the last one the IK failed, recently: it would fail again."""
+        if self._failed_target is None or self._cycles_since_solve >= RETRY_CYCLES:
+            return False
+        failed_m, failed_rotation = self._failed_target
+        offset_m = self._target_m - failed_m
+        if offset_m @ offset_m > _RETRY_POSITION_M**2:
+            return False
+        if kinematics.rotation_angle_rad(failed_rotation, self._target_rotation) > _RETRY_ROTATION_RAD:
+            return False
+        self._ik_failed_cycles += 1
+        return True
+
     def _solve(self) -> None:
-        tool_m = self._target_m - self._target_rotation[:, 2] * TIP_LENGTH_M
+        self._cycles_since_solve = 0
+        tool_m = self._target_m - self._target_rotation[:, 2] * self._tip_length_m
         result = self.ik.solve(tool_m, self._target_rotation, self._q_ik)
         # the limits that shaped the solution (or, if it failed, the closest configuration found)
         q = result.q
@@ -285,6 +308,7 @@ class PsmMujoco(FollowerBackend):
             if self._ik_failed_cycles:
                 log.info("%s: IK converges again, after %d cycles held", self, self._ik_failed_cycles)
             self._ik_failed_cycles = 0
+            self._failed_target = None
             self._q_ik = result.q
         else:
             if not self._ik_failed_cycles:
@@ -298,6 +322,7 @@ class PsmMujoco(FollowerBackend):
                     result.iterations,
                 )
             self._ik_failed_cycles += 1
+            self._failed_target = (self._target_m, self._target_rotation)
         self._flags["ik_failed"] = not result.converged
 
     def _board_force_n(self) -> np.ndarray:

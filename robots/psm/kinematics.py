@@ -140,3 +140,31 @@ def outer_joints_for(wrist_point_m: np.ndarray) -> np.ndarray:
 def shaft_end_distance_m(q: np.ndarray) -> float:
     """How far frame 4 (the end of the shaft, where the wrist starts) is from the RCM."""
     return float(np.linalg.norm(joint_frames(q)[3][:3, 3]))
+
+
+def jaw_tip(pose: np.ndarray) -> np.ndarray:
+    """The tip of the closed jaws (3,) of a tool pose (4×4): the point the follower commands and reports."""
+    pose = np.asarray(pose, dtype=float)
+    return pose[:3, 3] + pose[:3, 2] * table().jaw_tip_length_m
+
+
+def rotation_angle_rad(a: np.ndarray, b: np.ndarray) -> float:
+    """The angle between two rotations (3×3), accurate near zero (atan2 of the sine and the cosine)."""
+    relative = np.asarray(a, dtype=float).T @ np.asarray(b, dtype=float)
+    sine = 0.5 * np.linalg.norm(relative - relative.T) / math.sqrt(2.0)
+    return math.atan2(sine, (np.trace(relative) - 1.0) / 2.0)
+
+
+def random_reachable_configurations(n: int, seed: int) -> np.ndarray:
+    """``n`` random joint values (n, 6) within the limits with the shaft end at least 45 mm from the RCM.
+
+    Their forward kinematics are poses the IK must reach: the tests' and the benchmark's targets.
+    """
+    rng = np.random.default_rng(seed)
+    limits = table()
+    out: list[np.ndarray] = []
+    while len(out) < n:
+        q = rng.uniform(limits.lower, limits.upper)
+        if shaft_end_distance_m(q) >= limits.rcm_min_distance_m:
+            out.append(q)
+    return np.array(out).reshape(n, N_JOINTS)

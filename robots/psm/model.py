@@ -70,8 +70,9 @@ _ARM_DRIVES = (
 _FINGER_DRIVE = _Drive(armature=2e-5, inertia=2.0e-5)  # each jaw finger's hinge
 # The jaw actuator drives the tendon that sums the two finger angles: it sees half a finger's inertia.
 _JAW_INERTIA = _FINGER_DRIVE.inertia / 2.0
-# The URDF's effort (N·m or N) and velocity (rad/s or m/s) limits: Pinocchio needs them, nothing
-# here enforces them (MuJoCo's actuators are unsaturated, so a step settles as designed).
+# The URDF's effort (N·m or N) and velocity (rad/s or m/s) limits. The velocities are the joint
+# speed limits the backend moves its joint setpoints within (``PsmMujoco._move_setpoints``); the
+# efforts are not enforced (MuJoCo's actuators are unsaturated, so a step settles as designed).
 _URDF_LIMITS = ((50.0, 2.0), (50.0, 2.0), (100.0, 0.4), (1.0, 6.0), (1.0, 6.0), (1.0, 6.0))
 
 # The remote-centre mechanism that holds the RCM is not modelled: the yaw and pitch links carry a

@@ -25,15 +25,19 @@ class SimOperatorConfig:
     The follower reports the tool tip and the targets in metres in its own frame, and the gateway
     maps leader motion to follower motion as s·R·Δh, with R its ``--frame-rotation``; give the
     operator the same text in ``frame_rotation`` (``w,x,y,z`` or ``rpy:R,P,Y`` in degrees), as a
-    surgeon knows how the camera is aligned with the hands.
+    surgeon knows how the camera is aligned with the hands. Nothing checks that the two agree (the
+    operator sees only the follower's state, never the gateway's options): if they differ by an
+    angle θ, each stroke lands θ off its aim, the operator corrects stroke by stroke, and from a θ
+    of about 60–90° on (depending on the user's gain) its corrections no longer converge and it
+    gives up on every target. Set both, or neither.
 
     Units in 3D: the operator model's parameters are given in screen px (peak hand speed 2500 px/s,
     noise floors 1 px, …) and its between-user distributions were fitted there. Rather than re-fit
     them, the device measures 3D lengths in px-equivalents of ``length_unit_m`` each, on both sides
     (hand and instrument, so the scale s stays the ratio of the two). The default 0.2 mm is one
     px of a 2560 px wide, ~0.55 m monitor, which makes the peak hand speed 0.5 m/s, the hand's noise
-    floor 0.2 mm, and puts the PSM task (5 mm radius targets 3–8 cm apart) at the 2D game's
-    difficulty (20 px radius, 222 px apart): 25 px-eq radius, 150–400 px-eq apart.
+    floor 0.2 mm, and puts the PSM task (5 mm radius targets 5.7–7.8 cm apart) at the 2D game's
+    difficulty (20 px radius, 222 px apart): 25 px-eq radius, 285–390 px-eq apart.
     """
 
     seed: int = 0  # the simulated user and its motor noise, see ``OperatorParams.sample``

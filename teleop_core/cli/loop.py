@@ -20,13 +20,13 @@ if TYPE_CHECKING:  # the roles import zenoh and numpy: only when a subcommand ru
 log = logging.getLogger(__name__)
 
 
-def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+def add_bus_arguments(
+    parser: argparse.ArgumentParser,
+    *,
+    session_help: str = "session name: the keys' telescale/<session>/ prefix (default: default)",
+) -> None:
     group = parser.add_argument_group("bus (Zenoh)")
-    group.add_argument(
-        "--session",
-        default="default",
-        help="session name: the keys' telescale/<session>/ prefix (default: default)",
-    )
+    group.add_argument("--session", default="default", help=session_help)
     group.add_argument(
         "--mode",
         choices=["peer", "client"],
@@ -312,7 +312,7 @@ def _run_role(
 
 def _leader(args: argparse.Namespace) -> int:
     from teleop_core import plugins
-    from teleop_core.roles.leader import LeaderConfig, run_leader
+    from teleop_core.roles.leader import DeviceError, LeaderConfig, run_leader
 
     try:
         options = plugins.parse_options(args.options)
@@ -332,6 +332,8 @@ def _leader(args: argparse.Namespace) -> int:
             process_id=config.leader_id,
             description=describe(config, device),
         )
+    except DeviceError as exc:  # e.g. a 2D operator against a 3D task: one line naming the fix
+        raise UserError(str(exc)) from None
     finally:
         device.close()
 

@@ -84,10 +84,7 @@ def register(
     p.add_argument(
         "--wait-timeout-s", type=float, default=30.0, help="give up waiting after this long (default: 30)"
     )
-    add_bus_arguments(p)
-    for action in p._actions:
-        if action.dest == "session":
-            action.help = "session to replay into (default: the recorded one)"
+    add_bus_arguments(p, session_help="session to replay into (default: the recorded one)")
     p.set_defaults(handler=_replay, session=None)
     registry["replay"] = p
 
@@ -95,13 +92,24 @@ def register(
         "trials",
         parents=[parent],
         help="compute the trials table from a recording",
-        description="Feed a recording's task events and gateway status, in log-time order, to the same "
-        "trials code as the live task, and print the table (and write it with --out).",
+        description="Compute the trials table from a recording and print it (and write it with --out). "
+        "By default (--from recording) each trial is recomputed from the recorded follower states and clicks "
+        "with the live task's metric code (the states are at 100 Hz, so the values are close to, not identical "
+        "with, the live ones); a trial the recording cut off before its last click is logged and left out. "
+        "--from events gives the follower's own trial_end metrics instead, as the live demo printed them.",
         epilog="example: telescale trials lab1.mcap --out lab1.csv",
     )
     p.add_argument("recording", type=Path, metavar="FILE.mcap")
     p.add_argument("--out", type=Path, metavar="TRIALS.csv", help="also write the table to this CSV")
     p.add_argument("--user", help="participant name in the table (default: the recording's user metadata)")
+    p.add_argument(
+        "--from",
+        dest="source",
+        choices=("recording", "events"),
+        default="recording",
+        help="recording: recompute the metrics from the recorded states and clicks (default); "
+        "events: the follower's own trial_end metrics",
+    )
     p.set_defaults(handler=_trials)
     registry["trials"] = p
     return registry
@@ -207,13 +215,17 @@ def _trials(args: argparse.Namespace) -> int:
     from modeling.trials import format_rows, write_trials
 
     try:
-        rows = recorded_trials(args.recording, user=args.user)
+        rows = recorded_trials(args.recording, user=args.user, source=args.source)
     except RecordingError as exc:
         raise UserError(str(exc)) from None
     if not rows:
-        raise UserError(f"{args.recording}: the recording holds no finished trial (no trial_end task event)")
+        missing = "no trial_end task event" if args.source == "events" else "no trial with all its clicks"
+        raise UserError(f"{args.recording}: the recording holds no finished trial ({missing})")
     sys.stdout.write(format_rows(rows))
     if args.out is not None:
-        write_trials(rows, args.out)
+        try:
+            write_trials(rows, args.out)
+        except OSError as exc:  # e.g. a folder on the path is a file, or no permission
+            raise UserError(f"--out {args.out}: cannot write the table: {exc.strerror or exc}") from None
         log.info("wrote %d trials to %s", len(rows), args.out)
     return 0

@@ -5,7 +5,9 @@ A command is handed to the backend in the subscriber callback, the moment it arr
 command to the loop thread instead would cost a thread wake-up, about 0.1 ms here, on every
 command. The loop sleeps to absolute deadlines; each cycle checks the watchdog and steps the
 backend, and the state goes out at its own, lower rate (``state_rate_hz``), as the dVRK publishes
-at 100 Hz while its control loop runs at 1 kHz.
+at 100 Hz while its control loop runs at 1 kHz. Task events are numbered in the cycle, under the
+lock, and built after it is released, since building a trial end computes the trial's metrics
+(milliseconds) and commands must not wait for that.
 
 A backend with a camera (``camera_rate_hz`` > 0) is rendered in a thread of its own: it takes a
 snapshot of the scene under the lock and renders and encodes it outside, since a frame costs
@@ -114,27 +116,32 @@ def _run_camera(
         deadlines.sleep_until_next(clock, stop)
         if stop.is_set():
             break
-        with lock:  # only the copy; rendering under the lock would stall the 1 kHz loop
-            t_s = clock()
-            snapshot = backend.camera_snapshot()
+        # Any failure here (the snapshot, the GL stack, a frame the message rejects, the bus) turns
+        # the camera off with one line: the follower goes on without images.
+        stage = "the snapshot"
         try:
+            with lock:  # only the copy; rendering under the lock would stall the 1 kHz loop
+                t_s = clock()
+                snapshot = backend.camera_snapshot()
+            stage = "rendering"
             frame = backend.render(snapshot)
-        except Exception as exc:  # any failure of the GL stack: the follower goes on without images
-            log.error("follower %s: camera off, rendering failed: %s", sender, exc)
-            return
-        seq += 1
-        images.put(
-            CameraImage(
-                sender=sender,
-                seq=seq,
-                t_s=t_s,
-                camera=frame.camera,
-                format=frame.format,
-                width=frame.width_px,
-                height=frame.height_px,
-                data=frame.data,
+            stage = "publishing"
+            seq += 1
+            images.put(
+                CameraImage(
+                    sender=sender,
+                    seq=seq,
+                    t_s=t_s,
+                    camera=frame.camera,
+                    format=frame.format,
+                    width=frame.width_px,
+                    height=frame.height_px,
+                    data=frame.data,
+                )
             )
-        )
+        except Exception as exc:
+            log.error("follower %s: camera off, %s failed: %s: %s", sender, stage, type(exc).__name__, exc)
+            return
     if deadlines.overruns:
         log.info("follower %s: camera missed %d frames", sender, deadlines.overruns)
 
@@ -209,7 +216,8 @@ def run_follower(
             if state is not None:
                 states.put(state)
                 state_deadlines.advance(now_s)
-            for event in events:
+            for pending in events:  # built here, off the lock: a trial end computes its metrics
+                event = pending.build()
                 event_publisher.put(event)
                 log.log(
                     logging.DEBUG if event.kind == "click" else logging.INFO,

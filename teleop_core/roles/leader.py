@@ -22,6 +22,15 @@ from teleop_core.rtt import RttFilter, echo_hold_s
 log = logging.getLogger(__name__)
 
 
+class DeviceError(ValueError):
+    """The device cannot work with what the follower reports (e.g. a 2D operator, a 3D task).
+
+    A device says so by raising a ``ValueError`` from ``observe``; the leader stops and the CLI
+    prints the device's message as its one-line error: the fix is in the leader's options, so a
+    retry or a traceback would not help.
+    """
+
+
 @dataclass(frozen=True)
 class LeaderConfig:
     bus: BusConfig = field(default_factory=BusConfig)
@@ -36,7 +45,10 @@ class LeaderConfig:
 def run_leader(
     config: LeaderConfig, bus: Bus, device: LeaderDevice, stop: threading.Event, clock: Clock = monotonic
 ) -> int:
-    """Stream the device until ``stop`` or until it runs out; returns the number of samples sent."""
+    """Stream the device until ``stop`` or until it runs out; returns the number of samples sent.
+
+    Raises ``DeviceError`` when the device rejects the feedback (a ``ValueError`` from ``observe``).
+    """
     session = config.bus.session
     rejects = RejectCounter(f"leader {config.leader_id}")
     rtt = RttFilter()
@@ -65,7 +77,14 @@ def run_leader(
         if state is not None:
             if state.leader_t_s is not None and start_s <= state.leader_t_s <= now_s:
                 rtt.add(sent_s=state.leader_t_s, now_s=now_s, held_s=echo_hold_s(state))
-            device.observe(state, rtt_s=rtt.filtered_s, now_s=now_s)
+            try:
+                device.observe(state, rtt_s=rtt.filtered_s, now_s=now_s)
+            except ValueError as exc:
+                # the traceback stays available (--log-level DEBUG) in case it is a bug, not bad input
+                log.debug(
+                    "leader %s: device %s rejected the feedback", config.leader_id, device, exc_info=True
+                )
+                raise DeviceError(f"leader {config.leader_id}: {exc}") from exc
         out = device.sample(now_s)
         if out is None:
             log.info("leader %s: device finished after %d samples", config.leader_id, seq)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import struct
 from pathlib import Path
 
 import pytest
@@ -178,6 +179,28 @@ def test_recover_carries_over_unknown_channels_and_a_complete_file_unchanged(tmp
         recover(tmp_path / "a.mcap", tmp_path / "a.mcap")
 
 
+@pytest.mark.parametrize("data_length", [1 << 40, (1 << 63) + 5])  # MemoryError; past ssize_t: OverflowError
+def test_a_corrupt_chunk_length_is_damage_not_a_traceback(tmp_path: Path, data_length: int) -> None:
+    whole = write(
+        tmp_path / "whole.mcap", [(SAMPLE, T0_NS + i, sample(i)) for i in range(1, 301)], flush_every=100
+    )
+    with whole.open("rb") as stream:
+        second = make_reader(stream).get_summary().chunk_indexes[1].chunk_start_offset
+    # a chunk record: opcode, record length, start and end time, uncompressed size, CRC, compression
+    # ("zstd", length-prefixed), then the length of its data, which the reader allocates before reading
+    at = second + 1 + 8 + 8 + 8 + 8 + 4 + 4 + len("zstd")
+    data = bytearray(whole.read_bytes())
+    assert struct.unpack_from("<Q", data, at)[0] < len(data)  # it is the data length we overwrite
+    struct.pack_into("<Q", data, at, data_length)
+    broken = tmp_path / "broken.mcap"
+    broken.write_bytes(data)
+    with pytest.raises(RecordingError, match=r"a damaged chunk .*can rescue 100 messages"):
+        list(read_messages(broken))
+    report = recover(broken, tmp_path / "fixed.mcap")
+    assert not report.complete and report.messages == 100 and report.damage
+    assert [m.payload for m in read_messages(tmp_path / "fixed.mcap")] == [sample(i) for i in range(1, 101)]
+
+
 @pytest.mark.parametrize(
     ("content", "message"),
     [
@@ -218,11 +241,11 @@ def test_trials_from_a_recording_are_the_live_collectors_rows(tmp_path: Path) ->
             live.on_event(decode(payload, TaskEvent))
         elif topic == STATUS:
             live.on_status(decode(payload, GatewayStatus))
-    rows = recorded_trials(path)
+    rows = recorded_trials(path, source="events")
     assert len(rows) == 2 and rows[0]["user"] == "ann" and rows[1]["rtt_measured_s"] == 0.30
     assert math.isnan(rows[0]["throughput"])
     assert json.dumps(rows, default=str) == json.dumps(live.rows, default=str)  # NaN == NaN here
-    assert recorded_trials(path, user="bob")[0]["user"] == "bob"
+    assert recorded_trials(path, user="bob", source="events")[0]["user"] == "bob"
 
 
 def test_a_recording_without_a_participant_needs_user(tmp_path: Path) -> None:
@@ -272,11 +295,23 @@ def test_trials_replay_and_recover_on_a_damaged_file_are_one_line_and_exit_2(
         ["replay", str(tmp_path / "whole.mcap"), "--speed", "0"], capsys
     )
     assert "no finished trial" in _one_line_error(
-        ["trials", str(tmp_path / "whole.mcap"), "--user", "u"], capsys
+        ["trials", str(tmp_path / "whole.mcap"), "--user", "u", "--from", "events"], capsys
     )
     assert "--meta takes KEY=VALUE" in _one_line_error(
         ["record", "--out", str(tmp_path / "r.mcap"), "--meta", "x"], capsys
     )
+
+
+def test_trials_out_to_an_unwritable_path_is_one_line_and_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    metrics = dict.fromkeys(TRIAL_COLUMNS[4:], 2.5) | {"scale": 0.4, "clutches": 1.0}
+    timeline = [(EVENTS, event(1, "trial_start", 0)), (EVENTS, event(2, "trial_end", 0, **metrics))]
+    path = write(tmp_path / "r.mcap", [(topic, T0_NS + i, p) for i, (topic, p) in enumerate(timeline)])
+    (tmp_path / "afile").write_text("")  # a file where --out wants a folder
+    argv = ["trials", str(path), "--from", "events", "--out", str(tmp_path / "afile" / "x.csv")]
+    line = _one_line_error(argv, capsys)
+    assert line.endswith(f"--out {tmp_path / 'afile' / 'x.csv'}: cannot write the table: File exists"), line
 
 
 def test_recover_cli_reports_per_topic_counts(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

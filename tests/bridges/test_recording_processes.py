@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import logging
 import signal
 import subprocess
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -11,7 +13,14 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from bridges.recording import RecordingError, read_messages, read_metadata
+from bridges.recording import (
+    RecorderConfig,
+    RecordingError,
+    _ConfigWatcher,
+    read_messages,
+    read_metadata,
+    run_recorder,
+)
 from teleop_core import keys
 from teleop_core.clock import Deadlines
 from teleop_core.demo import free_tcp_port, loopback_role_args, telescale_command
@@ -110,3 +119,30 @@ def test_after_a_sigkill_recover_rescues_all_but_at_most_the_last_second(
     assert f"can rescue {len(rescued)} messages" in str(error.value)
     lost = count - len(rescued)
     assert 0 <= lost <= rate_hz * 1.0, f"lost {lost} samples ({lost / rate_hz:.2f} s) to the SIGKILL"
+
+
+def test_the_config_watcher_is_joined_before_the_session_closes(
+    open_probe, session_name: str, tmp_path: Path
+) -> None:
+    probe = open_probe(session=session_name)
+    probe.bus.serve_config("tester", "probe", {"delay_s": 0.25})
+    stop = threading.Event()
+    stop.set()  # stop at once: the watcher's first query may still be running when the recorder ends
+    run_recorder(RecorderConfig(out=tmp_path / "r.mcap", bus=probe.bus.config), probe.bus, stop)
+    # a watcher left running would query the session the caller closes next
+    assert "recorder-configs" not in {thread.name for thread in threading.enumerate()}
+    assert read_metadata(tmp_path / "r.mcap")["session"]["session"] == session_name
+
+
+def test_a_failing_config_query_is_logged_once_and_not_raised(
+    open_probe, session_name: str, caplog: pytest.LogCaptureFixture
+) -> None:
+    probe = open_probe(session=session_name)
+    watcher = _ConfigWatcher(probe.bus)
+    probe.bus.session.close()  # every query on it now fails with a Zenoh error
+    with caplog.at_level(logging.WARNING, logger="bridges.recording"):
+        watcher.query()
+        watcher.query()
+    failures = [r.getMessage() for r in caplog.records if "cannot query the configurations" in r.getMessage()]
+    assert len(failures) == 1, caplog.records
+    assert watcher.take() == {}

@@ -207,6 +207,12 @@ def test_bad_input_names_the_argument_and_the_values(name: str, broken, message:
     [
         ({"simpson": "trapezoid"}, "simpson must be one of ('cartwright', 'avg'), got 'trapezoid'"),
         ({"target_width": 0.0}, "target_width must be a finite length > 0, got 0.0"),
+        (
+            {"normal": (0, 0, 0)},
+            "normal: expected a finite nonzero 3-vector (the task surface's normal), got [0",
+        ),
+        ({"normal": (0, 1)}, "nonzero 3-vector (the task surface's normal), got [0.0, 1.0]"),
+        ({"normal": (0, np.nan, 1)}, "nonzero 3-vector (the task surface's normal), got [0.0, nan, 1.0]"),
     ],
 )
 def test_bad_options_are_rejected(options: dict, message: str) -> None:
@@ -238,33 +244,106 @@ def test_a_planar_trial_turned_anywhere_in_3d_gives_its_2d_metrics() -> None:
     time_s, position, click, clutch, targets = _wobbly_trial(dims=2)
     planar = trial_metrics(time_s, position, click, clutch, targets).as_row()
     assert planar["osd"] > 0 and planar["clutches"] > 0  # every metric is exercised
+    # on the surface z = 0 with the default normal +z, the 3-D frame is the published one, bit for bit
+    flat = trial_metrics(time_s, _in_plane(position), click, clutch, _in_plane(targets)).as_row()
+    assert flat == planar
     for seed in range(3):
         rotation = _rotation_3d(seed)
         turned = trial_metrics(
-            time_s, _turned(position, rotation), click, clutch, _turned(targets, rotation)
+            time_s,
+            _turned(position, rotation),
+            click,
+            clutch,
+            _turned(targets, rotation),
+            normal=rotation[:, 2],  # the plane's normal turns with it
         ).as_row()
         assert turned == pytest.approx(planar, rel=1e-9)
 
 
+def _in_plane(points_2d: np.ndarray) -> np.ndarray:
+    return np.pad(points_2d, ((0, 0), (0, 1)))
+
+
 def _turned(points_2d: np.ndarray, rotation: np.ndarray) -> np.ndarray:
     """2-D points as the plane z = 0 of 3-D space, turned by ``rotation`` and moved off the origin."""
-    return np.pad(points_2d, ((0, 0), (0, 1))) @ rotation.T + (10.0, -250.0, 75.0)
+    return _in_plane(points_2d) @ rotation.T + (10.0, -250.0, 75.0)
 
 
 @pytest.mark.parametrize("mirror", [False, True])
-def test_3d_metrics_depend_on_no_axis_position_or_handedness(mirror: bool) -> None:
+def test_3d_metrics_depend_on_no_axis_position_or_handedness_when_the_normal_moves_along(
+    mirror: bool,
+) -> None:
     time_s, position, click, clutch, targets = _wobbly_trial(dims=3)
     original = trial_metrics(time_s, position, click, clutch, targets).as_row()
     transform = _rotation_3d(11) @ np.diag([1.0, 1.0, -1.0 if mirror else 1.0])
-    moved = trial_metrics(time_s, position @ transform.T - 30.0, click, clutch, targets @ transform.T - 30.0)
+    moved = trial_metrics(
+        time_s,
+        position @ transform.T - 30.0,
+        click,
+        clutch,
+        targets @ transform.T - 30.0,
+        normal=transform[:, 2],  # the image of +z (mirrored: −n, which gives the same frame up to signs)
+    )
     assert moved.as_row() == pytest.approx(original, rel=1e-9)
+
+
+@pytest.mark.parametrize("angle", [0.4, 2.0, -2.9])
+def test_3d_metrics_do_not_change_when_the_trial_turns_about_the_normal(angle: float) -> None:
+    time_s, position, click, clutch, targets = _wobbly_trial(dims=3)
+    original = trial_metrics(time_s, position, click, clutch, targets).as_row()
+    c, s = math.cos(angle), math.sin(angle)
+    about_z = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    turned = trial_metrics(time_s, position @ about_z.T + 5.0, click, clutch, targets @ about_z.T + 5.0)
+    assert turned.as_row() == pytest.approx(original, rel=1e-9)
+    # only the normal's direction counts, not its length or sense
+    other_normal = trial_metrics(time_s, position, click, clutch, targets, normal=(0.0, 0.0, -2.5))
+    assert other_normal.as_row() == pytest.approx(original, rel=1e-9)
+
+
+def _ring_trial_with_a_constant_miss(
+    miss: str, rotation: np.ndarray, delta: float = 6.0
+) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
+    """Nine targets on a ring in ISO order (every movement a 160° chord) on the surface through the
+    origin with normal n = rotation·z, each end point δ from its goal: straight up (δ·n) or to the left
+    of its movement (δ·(n × u)/|n × u|, u from the previous end point to the goal). The first
+    click ends no movement; for "up" it is δ up too, so that every movement is alike."""
+    angles = np.deg2rad(40.0 * ((5 * np.arange(9)) % 9))
+    goals = 75.0 * np.column_stack([np.cos(angles), np.sin(angles), np.zeros(9)]) @ rotation.T
+    normal = rotation[:, 2]
+    ends = [goals[0] + (delta * normal if miss == "up" else 0.0)]
+    for goal in goals[1:]:
+        if miss == "up":
+            ends.append(goal + delta * normal)
+        else:
+            left = np.cross(normal, goal - ends[-1])
+            ends.append(goal + delta * left / np.linalg.norm(left))
+    return (*_straight_trial(list(np.array(ends)), list(np.arange(9) * 0.7), 10), goals), normal
+
+
+@pytest.mark.parametrize("tilt", [None, 4])
+def test_a_constant_miss_above_the_targets_counts_as_no_spread_like_one_to_their_left(
+    tilt: int | None,
+) -> None:
+    # The review's case: with the miss vector u × Δ pooled, δ = 6 straight up gave We = 4.133·6 =
+    # 24.8 on this ring, the same miss to the left gave 0. Both are the same systematic offset
+    # across the movement, so neither spreads the end points: We = 0 for both.
+    rotation = np.eye(3) if tilt is None else _rotation_3d(tilt)
+    for miss in ("up", "left"):
+        log, normal = _ring_trial_with_a_constant_miss(miss, rotation)
+        metrics = trial_metrics(*log, target_width=10.0, normal=normal)
+        assert metrics.target_error == pytest.approx(6.0, rel=1e-12)  # the miss is there...
+        assert metrics.effective_width == pytest.approx(0.0, abs=1e-9)  # ...and is no spread
+        assert metrics.target_error_rate == 100.0
+    if tilt is not None:  # the frame follows the normal given: with the default +z it is another miss
+        log, _ = _ring_trial_with_a_constant_miss("up", rotation)
+        assert trial_metrics(*log, target_width=10.0).effective_width > 1.0
 
 
 @pytest.mark.parametrize(
     ("axis", "side"),
     [
         ((1.0, 0.0), (0.0, 1.0)),  # 2-D: the published frame's y'
-        ((1.0, 0.0, 0.0), (0.0, 0.0, 1.0)),  # 3-D, missing above the board plane
+        ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0)),  # 3-D, on the surface (normal +z)
         ((1.0, 1.0, 1.0), (1.0, -1.0, 0.0)),  # 3-D, along no coordinate axis
     ],
 )
@@ -273,8 +352,10 @@ def test_a_miss_to_one_side_of_back_and_forth_moves_spreads_across_them(
 ) -> None:
     # Every end point sits δ to the same side w of its goal, so each movement starts δ·w off the
     # line and heads for the goal tilted: u = (±L·a − δ·w)/√(L² + δ²). Then x' = u·δw is the same
-    # for all movements (no spread) and u × δw = ±Lδ/√(L² + δ²)·(a × w) alternates in sign: left of
-    # the movement one way, right of it the other, as in the published frame.
+    # for all movements (no spread) and the rest of δw, of length Lδ/√(L² + δ²), changes sign
+    # between the two directions: left of the movement one way, right of it the other, as in the
+    # published frame. (Here w·n = 0 and (n × a)·(n × w) = 0, so it splits into y' and z' alike
+    # both ways. A miss straight up does not change sides: see the ring test below.)
     reach, delta = 120.0, 6.0
     a, w = (np.array(v) / np.linalg.norm(v) for v in (axis, side))
     goals = np.array([np.zeros_like(a), reach * a] * 2 + [np.zeros_like(a)])
@@ -313,7 +394,7 @@ def _3d_trial_missing_along_the_movement(
     delta: float, samples: int = 20
 ) -> tuple[tuple[np.ndarray, ...], dict]:
     """Nine scattered 3-D goals; each end point misses its goal by δ along the movement, alternately
-    past it and short of it, so x' = ±δ, u × Δ = 0 and We = 4.133·δ over the 8 movements."""
+    past it and short of it, so x' = ±δ, y' = z' = 0 and We = 4.133·δ over the 8 movements."""
     goals = np.random.default_rng(5).uniform(-60, 60, (9, 3))
     ends = [goals[0]]
     for i, goal in enumerate(goals[1:], start=1):

@@ -164,6 +164,7 @@ def test_the_next_trial_starts_with_a_new_ring_and_its_own_log() -> None:
     _play_trial(driver, first_targets, np.random.default_rng(2))
     events = backend.take_events()
     assert [e.kind for e in events[-2:]] == ["trial_end", "trial_start"]
+    first_end, first_expected = events[-2], driver.expected_metrics(first_targets)
     assert events[-1].trial == 1 and not backend.finished
     second_targets = np.array([t[:2] for t in events[-1].targets])
     np.testing.assert_array_equal(second_targets, backend.task.targets)
@@ -179,6 +180,10 @@ def test_the_next_trial_starts_with_a_new_ring_and_its_own_log() -> None:
     assert events[-2].metrics["clutches"] == 0.0
     for key, value in expected.items():
         assert events[-2].metrics[key] == pytest.approx(value, rel=1e-12), key
+    # the first trial's metrics, computed only now, on first read, come from its own log and ring
+    for key, value in first_expected.items():
+        assert first_end.metrics[key] == pytest.approx(value, rel=1e-12), key
+    assert first_end.metrics["clutches"] == 1.0
     assert backend.finished
 
 

@@ -20,7 +20,7 @@ from robots.psm.config import PsmMujocoConfig
 from robots.psm.scene import TaskScene
 from robots.psm.task import ReachTask, ReachTaskConfig
 from robots.sim_operator.config import SimOperatorConfig
-from robots.sim_operator.device import SimOperatorDevice
+from robots.sim_operator.device import DimensionMismatchError, SimOperatorDevice
 from robots.sim_operator.model import (
     MIN_JERK_PEAK,
     Observation,
@@ -515,6 +515,102 @@ def test_the_3d_device_is_the_model_in_px_equivalents_of_length_unit_m() -> None
         assert sample.orientation is None  # the PSM keeps its orientation
         moved |= np.linalg.norm(sample.position) > 0.01
     assert moved
+
+
+# ---- the operator's dims against the follower's task ----------------------------------------------
+
+
+def feedback_from(state: BackendState) -> FollowerState:
+    """The follower state a runner publishes for a backend state, joints included."""
+    return msgspec.structs.replace(
+        follower_state(state.task), position=state.position, joint_positions=state.joint_positions
+    )
+
+
+@functools.cache
+def psm_state() -> BackendState:
+    backend = PsmMujoco(PsmMujocoConfig(seed=0, camera_hz=0.0))
+    try:
+        return backend.state()
+    finally:
+        backend.close()
+
+
+PLANAR_TASK = TaskView(
+    trial=0,
+    target_index=0,
+    target=(1500.0, 540.0, 0.0),
+    next_target=(1060.0, 540.0, 0.0),
+    target_radius=20.0,
+    clicks=0,
+)
+
+
+def test_a_2d_operator_refuses_the_psm_task_naming_the_fix() -> None:
+    device = SimOperatorDevice(SimOperatorConfig())
+    with pytest.raises(
+        DimensionMismatchError,
+        match=r"^sim-operator SimOperatorDevice: the follower's task is 3D \(it reports 6 joint positions\) "
+        r"but this operator has dims=2: run the leader with -o dims=3$",
+    ):
+        device.observe(feedback_from(psm_state()), rtt_s=None, now_s=0.0)
+    assert issubclass(DimensionMismatchError, ValueError)  # what the leader turns into a one-line error
+
+
+@pytest.mark.parametrize(
+    ("change", "what"),
+    [
+        ({"position": (1280.0, 540.0, -0.1)}, "instrument is at z = -0.1"),
+        (
+            {"task": msgspec.structs.replace(PLANAR_TASK, target=(0.03, 0.02, 0.004))},
+            "target is at z = 0.004",
+        ),
+        (
+            {"task": msgspec.structs.replace(PLANAR_TASK, next_target=(0.0, 0.0, 1e-9))},
+            "next target is at z = 1e-09",
+        ),
+    ],
+)
+def test_a_2d_operator_takes_a_point_off_the_plane_for_a_3d_task(
+    change: dict[str, object], what: str
+) -> None:
+    # a 3D follower without joints (a point tool, a kinematic model) gives itself away by its heights
+    feedback = msgspec.structs.replace(follower_state(PLANAR_TASK), **change)
+    with pytest.raises(DimensionMismatchError, match=rf"task is 3D \(its {what}, off .*-o dims=3$"):
+        SimOperatorDevice(SimOperatorConfig()).observe(feedback, rtt_s=None, now_s=0.0)
+
+
+def test_a_3d_operator_refuses_the_2d_task_naming_the_fix() -> None:
+    device = SimOperatorDevice(SimOperatorConfig(dims=3))
+    feedback = feedback_from(Cursor2D(Cursor2DConfig(seed=0)).state())
+    with pytest.raises(
+        DimensionMismatchError,
+        match=r"^sim-operator SimOperatorDevice: the follower's task is 2D \(no joints; instrument at "
+        r"\(1280, 540\) and target at \(.+\), both on z = 0\) but this operator has dims=3: run the "
+        r"leader with -o dims=2 and without the 3D options$",
+    ):
+        device.observe(feedback, rtt_s=None, now_s=0.0)
+
+
+def test_each_operator_accepts_its_own_task() -> None:
+    flat = SimOperatorDevice(SimOperatorConfig())
+    flat.observe(feedback_from(Cursor2D(Cursor2DConfig(seed=0)).state()), rtt_s=None, now_s=0.0)
+    master = SimOperatorDevice(SimOperatorConfig(dims=3))
+    master.observe(feedback_from(psm_state()), rtt_s=None, now_s=0.0)
+    assert master.sample(0.0) is not None
+
+
+def test_a_3d_operator_judges_z_0_only_until_the_follower_has_shown_it_is_3d() -> None:
+    device = SimOperatorDevice(SimOperatorConfig(dims=3))
+    at_origin = msgspec.structs.replace(follower_state(None), position=(0.0, 0.0, 0.0))
+    device.observe(at_origin, rtt_s=None, now_s=0.0)  # no task: a 3D tool may rest at z = 0
+    tip_up = msgspec.structs.replace(at_origin, position=(0.0, 0.0, 0.01))
+    device.observe(tip_up, rtt_s=None, now_s=0.1)
+    planar = msgspec.structs.replace(at_origin, task=PLANAR_TASK)
+    device.observe(planar, rtt_s=None, now_s=0.2)  # a 3D task that reaches z = 0: still the 3D task
+    device.reset(0.3)  # a new run may face another follower: judge again
+    with pytest.raises(DimensionMismatchError, match="task is 2D"):
+        device.observe(planar, rtt_s=None, now_s=0.3)
 
 
 # ---- 3D: a hand-held master driving the PSM's reach task ------------------------------------------

@@ -1,14 +1,25 @@
-"""The follower runner's logic around the real cursor2d backend, on a simulated clock."""
+"""The follower runner's logic around the real cursor2d backend, on a simulated clock; and its shell
+(``run_follower``) on a real Zenoh session, where the behaviour needs the threads."""
 
 from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import pytest
 
+from robots.base import CameraFrame
 from robots.cursor2d.backend import Cursor2D
 from robots.cursor2d.config import Cursor2DConfig
+from robots.cursor2d.task import FittsTask
+from teleop_core import keys
+from teleop_core.bus import BusConfig
 from teleop_core.follower_core import FollowerCore
-from teleop_core.messages import FollowerCommand, FollowerState, decode, encode
+from teleop_core.messages import FollowerCommand, FollowerState, TaskEvent, decode, encode
+from teleop_core.roles.follower import FollowerConfig, run_follower
 
 CENTRE = (1280.0, 540.0, 0.0)
 WATCHDOG_S = 0.1
@@ -173,9 +184,13 @@ def test_backend_clamping_is_reported_in_the_flags() -> None:
     assert _cycle(core, 0.02).flags == ()
 
 
+def _built(core: FollowerCore, now_s: float) -> list[TaskEvent]:
+    return [pending.build() for pending in core.take_events(now_s)]
+
+
 def test_events_are_stamped_with_sender_and_sequence() -> None:
     core = _core()
-    (start,) = core.take_events(0.5)
+    (start,) = _built(core, 0.5)
     assert (start.sender, start.seq, start.t_s, start.kind, start.trial) == ("fol", 1, 0.5, "trial_start", 0)
     assert len(start.targets) == 10
     assert core.take_events(0.6) == []
@@ -183,10 +198,54 @@ def test_events_are_stamped_with_sender_and_sequence() -> None:
     assert core.take_events(1.0) == []
     core.on_command(_command(2, 1.0, clicks=5), 1.05)
     core.on_command(_command(3, 2.0, clicks=7), 1.06)
-    events = core.take_events(1.3)
+    events = _built(core, 1.3)
     assert [(e.kind, e.seq, e.t_s, e.sender) for e in events] == [("click", k, 1.3, "fol") for k in (2, 3, 4)]
     assert events[0].position == (CENTRE[0] + 1.0, CENTRE[1], 0.0)
     assert events[2].position == (CENTRE[0] + 2.0, CENTRE[1], 0.0)
+
+
+class _CountingTask(FittsTask):
+    """The real Fitts task, counting how often a trial's metrics are computed."""
+
+    computed = 0
+
+    def _extra_metrics(self, time_s: np.ndarray, extras: np.ndarray) -> dict[str, float]:
+        self.computed += 1
+        return {}
+
+
+def _counting_core_after_a_trial() -> tuple[FollowerCore, _CountingTask]:
+    """A core whose backend has just ended trial 0 of 2 (ten clicks along a line), events not taken."""
+    core = _core(trials=2)
+    assert isinstance(core.backend, Cursor2D)
+    core.backend.task = task = _CountingTask(core.backend.config)
+    core.on_command(_command(1, 0.0), 0.01)  # the click baseline
+    for k in range(10):
+        core.on_command(_command(2 * k + 2, 30.0 * k + 10.0, 5.0, clicks=k), 0.05 + 0.1 * k)
+        core.on_command(_command(2 * k + 3, 30.0 * k + 20.0, clicks=k + 1), 0.1 + 0.1 * k)
+    return core, task
+
+
+def test_a_trial_end_is_numbered_in_order_and_its_metrics_computed_only_when_built() -> None:
+    core, task = _counting_core_after_a_trial()
+    pending = core.take_events(1.2)  # what the runner does under its lock: no metrics yet
+    kinds = [p.occurrence.kind for p in pending]
+    assert kinds == ["trial_start"] + ["click"] * 10 + ["trial_end", "trial_start"]
+    assert [p.seq for p in pending] == list(range(1, 14))
+    assert task.computed == 0
+    # the next trial goes on before they are built: the finished trial's metrics are its own
+    core.on_command(_command(30, 500.0, clicks=11), 1.3)
+    core.on_command(_command(31, 900.0, -300.0), 1.4)
+    events = [p.build() for p in pending]  # after the lock
+    assert task.computed == 1
+    end = events[11]
+    assert (end.kind, end.trial, end.seq, end.t_s) == ("trial_end", 0, 12, 1.2)
+    _, untouched = _counting_core_after_a_trial()
+    expected = untouched.take_events()[-2].metrics
+    assert end.metrics == expected and math.isfinite(expected["throughput"]) and expected["scale"] == 0.5
+    assert pending[11].build() == end and task.computed == 1  # computed once
+    (click,) = _built(core, 1.5)
+    assert (click.kind, click.trial, click.seq) == ("click", 1, 14)
 
 
 @pytest.mark.parametrize(
@@ -236,3 +295,57 @@ def test_after_a_hold_a_restarted_gateway_numbering_from_one_is_followed() -> No
     _cycle(core, 0.001 + WATCHDOG_S + 0.01)  # the gateway died: hold
     core.on_command(_command(1, 0.0), 1.0)
     assert _cycle(core, 1.001).command_seq == 1 and not core.rejects.counts
+
+
+class _FailingCamera(Cursor2D):
+    """The cursor2d backend with a camera that fails at one ``stage`` of a frame."""
+
+    def __init__(self, config: Cursor2DConfig, stage: str) -> None:
+        super().__init__(config)
+        self.stage = stage
+        self.failing = threading.Event()  # set just before the failure
+
+    @property
+    def camera_rate_hz(self) -> float:
+        return 50.0
+
+    def camera_snapshot(self) -> tuple[float, float, float]:
+        if self.stage == "the snapshot":
+            self.failing.set()
+            raise RuntimeError("no scene")
+        return self._position
+
+    def render(self, snapshot: tuple[float, float, float]) -> CameraFrame:
+        self.failing.set()
+        if self.stage == "rendering":
+            raise RuntimeError("no GL context")
+        unencodable: Any = object()  # "publishing": a frame whose data the message cannot encode
+        return CameraFrame(camera="endoscope", format="png", width_px=1, height_px=1, data=unencodable)
+
+
+@pytest.mark.filterwarnings("error::pytest.PytestUnhandledThreadExceptionWarning")
+@pytest.mark.parametrize("stage", ["the snapshot", "rendering", "publishing"])
+def test_a_failing_camera_is_turned_off_with_one_line_and_the_follower_carries_on(
+    stage: str, session_name: str, open_probe: Callable[..., Any], caplog: pytest.LogCaptureFixture
+) -> None:
+    probe = open_probe(session=session_name)
+    states = probe.watch(keys.follower_state(session_name, "follower"), FollowerState)
+    backend = _FailingCamera(Cursor2DConfig(), stage)
+    config = FollowerConfig(bus=BusConfig(session=session_name, multicast_scouting=False))
+    stop = threading.Event()
+    runner = threading.Thread(target=run_follower, args=(config, probe.bus, backend, stop))
+    runner.start()
+    try:
+        assert backend.failing.wait(10.0), "the camera never ran"
+        since = len(states.items)
+        states.wait(lambda m: True, since=since + 20, timeout_s=10.0, what="20 states after the failure")
+        assert runner.is_alive()
+    finally:
+        stop.set()
+        runner.join()
+    lines = [
+        r.getMessage()
+        for r in caplog.records
+        if r.name == "teleop_core.roles.follower" and r.levelname == "ERROR"
+    ]
+    assert len(lines) == 1 and lines[0].startswith(f"follower follower: camera off, {stage} failed: "), lines

@@ -15,7 +15,7 @@ from PIL import Image
 
 from robots.base import Setpoint
 from robots.psm import kinematics
-from robots.psm.backend import MAX_SUBSTEPS, PsmMujoco, home_joint_positions
+from robots.psm.backend import ARM_JOINTS, MAX_SUBSTEPS, RETRY_CYCLES, PsmMujoco, home_joint_positions
 from robots.psm.camera import CameraError, CameraSnapshot, gl_platform
 from robots.psm.config import PsmMujocoConfig
 from robots.psm.scene import TaskScene
@@ -62,9 +62,9 @@ def rotated(quat, axis: tuple[float, float, float], angle_rad: float) -> tuple[f
     return matrix_to_quat(quat_to_matrix(quat) @ turn)
 
 
-def rotation_angle_rad(a, b) -> float:
-    relative = quat_to_matrix(a).T @ quat_to_matrix(b)
-    return math.acos(min(max((np.trace(relative) - 1) / 2, -1.0), 1.0))
+def rotation_angle_rad(a: tuple[float, ...], b: tuple[float, ...]) -> float:
+    """The angle between two orientations given as quaternions."""
+    return kinematics.rotation_angle_rad(quat_to_matrix(a), quat_to_matrix(b))
 
 
 @pytest.fixture
@@ -80,14 +80,9 @@ def driver(backend: PsmMujoco) -> Driver:
 # ---- the start and following --------------------------------------------------------------------
 
 
-def tip_of(pose: np.ndarray) -> np.ndarray:
-    """The jaw tip (the point the backend commands and reports) of a tool pose."""
-    return pose[:3, 3] + pose[:3, 2] * kinematics.table().jaw_tip_length_m
-
-
 def test_home_puts_the_jaw_tip_at_the_box_centre_with_the_wrist_straight(backend: PsmMujoco) -> None:
     q = home_joint_positions(SCENE)
-    np.testing.assert_allclose(tip_of(kinematics.forward(q)), SCENE.box_center_m, atol=1e-12)
+    np.testing.assert_allclose(kinematics.jaw_tip(kinematics.forward(q)), SCENE.box_center_m, atol=1e-12)
     np.testing.assert_array_equal(q[3:], 0.0)
     state = backend.state()
     np.testing.assert_allclose(state.position, SCENE.box_center_m, atol=1e-9)
@@ -114,7 +109,7 @@ def test_it_follows_a_smooth_trajectory_and_reports_measured_joints(driver: Driv
     np.testing.assert_allclose(state.position, target, atol=5e-5)
     # the reported joints are the physics' own: their forward kinematics is the reported tip pose
     pose = kinematics.forward(np.array(state.joint_positions))
-    np.testing.assert_allclose(tip_of(pose), state.position, atol=1e-9)
+    np.testing.assert_allclose(kinematics.jaw_tip(pose), state.position, atol=1e-9)
     assert rotation_angle_rad(matrix_to_quat(pose[:3, :3]), state.orientation) < 1e-6
 
 
@@ -143,6 +138,28 @@ def test_physics_keeps_to_the_wall_clock_and_never_catches_up_a_stall(backend: P
     assert backend.data.time - before_s == pytest.approx(MAX_SUBSTEPS * 1e-3)
     backend.step(DT_S, elapsed_s + 0.051)
     assert backend.data.time - before_s == pytest.approx((MAX_SUBSTEPS + 1) * 1e-3, abs=1.1e-3)
+
+
+def test_after_a_stall_the_setpoints_move_no_faster_than_the_physics_advances(backend: PsmMujoco) -> None:
+    """A 10 ms cycle advances the physics MAX_SUBSTEPS (5 ms): the joints and the jaw may move 5 ms' worth."""
+    driver = Driver(backend)
+    center = np.array(SCENE.box_center_m)
+    driver.run(go(center), 0.1)
+    ctrl = backend.data.ctrl
+    arm, jaw = [backend.model.actuator(name).id for name in ARM_JOINTS], backend.model.actuator("jaw").id
+    before_arm, before_jaw = ctrl[arm].copy(), float(ctrl[jaw])
+    # 2 rad of roll and a wide-open jaw at once, then a 10 ms stall
+    backend.apply(go(center, rotated(HOME_QUAT, (0.0, 0.0, 1.0), 2.0), grip=1.0), driver.now_s)
+    physics_s = backend.data.time
+    backend.step(0.01, driver.now_s + 0.01)
+    advanced_s = backend.data.time - physics_s
+    assert advanced_s == pytest.approx(MAX_SUBSTEPS * backend.model.opt.timestep)
+    moved = np.abs(ctrl[arm] - before_arm)
+    limit = backend.ik.model.velocityLimit * advanced_s
+    assert np.all(moved <= limit + 1e-12), (moved, limit)
+    assert moved[3] == pytest.approx(limit[3])  # the roll moved as far as it may, not twice as far
+    assert abs(float(ctrl[jaw]) - before_jaw) == pytest.approx(math.radians(720) * advanced_s)
+    assert "joint_speed_limited" in backend.state().flags
 
 
 # ---- clamping, limits and bad input ---------------------------------------------------------------
@@ -205,6 +222,37 @@ def test_an_unreachable_orientation_holds_the_last_good_configuration(
     state = driver.run(go(np.add(center, (0.005, 0.0, 0.0))), 0.5)[-1]
     assert "ik_failed" not in state.flags
     np.testing.assert_allclose(state.position, np.add(center, (0.005, 0.0, 0.0)), atol=5e-5)
+
+
+def test_holding_an_unreachable_pose_does_not_solve_the_ik_every_cycle(
+    driver: Driver, backend: PsmMujoco, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A leader holding a tilt past the wrist's limits, with a hand's tremor: the IK is solved again
+    only when the retry interval is up, not in every cycle (each failed solve is a warm and a cold run)."""
+    solves: list[int] = []
+    solve = backend.ik.solve
+
+    def counting_solve(*args: np.ndarray) -> object:
+        solves.append(round(driver.now_s / DT_S))
+        return solve(*args)
+
+    center = np.array(SCENE.box_center_m)
+    driver.run(go(center), 0.1)
+    monkeypatch.setattr(backend.ik, "solve", counting_solve)
+    beyond = rotated(HOME_QUAT, (1.0, 0.0, 0.0), 2.1)
+    tremor_m = np.random.default_rng(5).uniform(-2e-4, 2e-4, size=(500, 3))
+    states = []
+    for offset_m in tremor_m:
+        states += driver.run(go(center + offset_m, beyond), DT_S)
+    assert all("ik_failed" in s.flags for s in states)
+    cycles = len(tremor_m)
+    # one solve when the pose is first commanded, then one per retry interval
+    assert 1 <= len(solves) <= 1 + cycles // RETRY_CYCLES, solves
+    assert min(np.diff(solves), default=RETRY_CYCLES) >= RETRY_CYCLES
+    # a target that moves away from the failed one is solved at once: here, back to a reachable pose
+    solves.clear()
+    state = driver.run(go(center), DT_S)[-1]
+    assert len(solves) == 1 and "ik_failed" not in state.flags
 
 
 def test_a_jump_in_orientation_is_followed_within_the_joint_speed_limits(

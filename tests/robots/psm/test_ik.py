@@ -20,24 +20,12 @@ def ik() -> PsmIk:
     return PsmIk()
 
 
-def reachable_configurations(ik: PsmIk, n: int, seed: int) -> np.ndarray:
-    """Random in-limit configurations with the shaft end at least 45 mm from the RCM."""
-    rng = np.random.default_rng(seed)
-    table = kinematics.table()
-    out = []
-    while len(out) < n:
-        q = rng.uniform(table.lower, table.upper)
-        if kinematics.shaft_end_distance_m(q) >= table.rcm_min_distance_m:
-            out.append(q)
-    return np.array(out)
-
-
 def assert_within_limits(ik: PsmIk, q: np.ndarray) -> None:
     assert np.all(q >= ik.lower) and np.all(q <= ik.upper), q
 
 
 def test_forward_is_the_dh_table(ik: PsmIk) -> None:
-    for q in reachable_configurations(ik, 100, seed=20):
+    for q in kinematics.random_reachable_configurations(100, seed=20):
         position_m, rotation = ik.forward(q)
         reference = kinematics.forward(q)
         np.testing.assert_allclose(position_m, reference[:3, 3], rtol=0, atol=1e-12)
@@ -53,10 +41,10 @@ def test_the_insertion_limit_keeps_the_shaft_end_45_mm_from_the_rcm(ik: PsmIk) -
 
 @pytest.mark.parametrize("seeding", ["zero", "random", "near"])
 def test_reachable_targets_converge_within_the_limits(ik: PsmIk, seeding: str) -> None:
-    targets = reachable_configurations(ik, 300, seed=21)
+    targets = kinematics.random_reachable_configurations(300, seed=21)
     seeds = {
         "zero": np.zeros_like(targets),
-        "random": reachable_configurations(ik, 300, seed=22),
+        "random": kinematics.random_reachable_configurations(300, seed=22),
         "near": targets + np.random.default_rng(23).normal(0.0, 0.01, targets.shape),
     }[seeding]
     for q, seed in zip(targets, seeds, strict=True):

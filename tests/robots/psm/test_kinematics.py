@@ -117,3 +117,30 @@ def test_link_transform_is_modified_dh() -> None:
         d = link.d0 + (q if link.kind == "prismatic" else 0.0)
         expected = rx(link.alpha) @ shift(link.a, 0.0) @ rz(theta) @ shift(0.0, d)
         np.testing.assert_allclose(kinematics.link_transform(link, q), expected, atol=1e-15)
+
+
+def test_the_jaw_tip_is_along_the_tool_z_past_the_tool_point() -> None:
+    pose = kinematics.forward(np.array([0.2, -0.1, 0.15, 0.5, 0.3, -0.2]))
+    tip_m = kinematics.jaw_tip(pose)
+    length_m = kinematics.table().jaw_tip_length_m
+    assert np.linalg.norm(tip_m - pose[:3, 3]) == pytest.approx(length_m, abs=1e-15)
+    np.testing.assert_allclose((tip_m - pose[:3, 3]) / length_m, pose[:3, 2], atol=1e-12)
+
+
+@pytest.mark.parametrize("angle_rad", [0.0, 1e-7, 0.3, 2.0, math.pi - 1e-3])
+def test_rotation_angle_is_the_angle_turned_even_near_zero(angle_rad: float) -> None:
+    base = kinematics.forward(np.array([0.2, -0.1, 0.15, 0.5, 0.3, -0.2]))[:3, :3]
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    turn = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    assert kinematics.rotation_angle_rad(base, base @ turn) == pytest.approx(angle_rad, abs=1e-12)
+    assert kinematics.rotation_angle_rad(base @ turn, base) == pytest.approx(angle_rad, abs=1e-12)
+
+
+def test_random_reachable_configurations_keep_the_limits_and_the_rcm_distance() -> None:
+    table = kinematics.table()
+    q = kinematics.random_reachable_configurations(200, seed=3)
+    assert q.shape == (200, kinematics.N_JOINTS)
+    assert np.all(q >= table.lower) and np.all(q <= table.upper)
+    assert min(kinematics.shaft_end_distance_m(row) for row in q) >= table.rcm_min_distance_m
+    np.testing.assert_array_equal(q, kinematics.random_reachable_configurations(200, seed=3))
+    assert not np.array_equal(q, kinematics.random_reachable_configurations(200, seed=4))

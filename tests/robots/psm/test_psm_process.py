@@ -95,8 +95,7 @@ def test_the_arm_follows_a_leader_reports_joints_contact_flags_and_streams_the_e
         # the measured joints, consistent with the measured tip pose, and the contact force on the board
         assert len(state.joint_positions) == kinematics.N_JOINTS
         pose = kinematics.forward(np.array(state.joint_positions))
-        tip_m = pose[:3, 3] + pose[:3, 2] * kinematics.table().jaw_tip_length_m
-        np.testing.assert_allclose(tip_m, state.position, atol=1e-6)
+        np.testing.assert_allclose(kinematics.jaw_tip(pose), state.position, atol=1e-6)
         assert state.orientation is not None and state.contact_force_n is not None
         assert set(state.flags) <= {"clamped", "joint_speed_limited"}, state.flags
         assert state.task is not None and state.task.target_radius > 0

@@ -244,6 +244,7 @@ def test_the_next_trial_has_new_targets_and_its_own_log_then_the_task_is_done() 
     first_m = operator.play_trial()
     events = task.take_events()
     assert [(e.kind, e.trial) for e in events[-2:]] == [("trial_end", 0), ("trial_start", 1)]
+    first_end, first_expected = events[-2], operator.expected_metrics(first_m, task.config.target_radius_m)
     second_m = np.array(events[-1].targets)
     np.testing.assert_array_equal(second_m, task.targets)
     assert not np.allclose(second_m, first_m) and not task.done
@@ -257,6 +258,9 @@ def test_the_next_trial_has_new_targets_and_its_own_log_then_the_task_is_done() 
         operator.expected_metrics(second_m, task.config.target_radius_m), rel=1e-12
     )
     assert events[-2].metrics["clutches"] == 0.0
+    # the first trial's metrics, computed only now, on first read, come from its own log and targets
+    assert first_end.metrics == pytest.approx(first_expected, rel=1e-12)
+    assert first_end.metrics["clutches"] == 1.0
     assert task.done
     operator.cycle(clicks=1)  # once done, nothing more happens
     assert task.take_events() == [] and task.clicks_total == 20
