@@ -49,11 +49,9 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import logging
 import math
 import os
-import platform
 import signal
 import sys
 import tempfile
@@ -67,6 +65,8 @@ import numpy as np
 # run as a script, this folder comes first on sys.path, and its modeling.py would shadow the
 # modeling package: put the repository first
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from common import cpu_s, delays_argument, loadavg, write_results
 
 from teleop_core import keys
 from teleop_core.bus import BusConfig, open_bus
@@ -85,7 +85,6 @@ TARGETS = {  # name: (limit, unit)
     "lost": (0, "samples"),
     "cpu_total": (0.5, "core"),
 }
-_CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 
 @dataclass(frozen=True)
@@ -107,17 +106,6 @@ class ExtraProcess:
     name: str
     args: tuple[str, ...]
     alive: str  # <role>/<id>
-
-
-def cpu_s(pid: int) -> float:
-    """utime + stime of a process (all its threads), in seconds."""
-    with open(f"/proc/{pid}/stat") as handle:
-        fields = handle.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / _CLK_TCK  # fields 14 and 15 of proc(5)
-
-
-def loadavg() -> list[float]:
-    return [float(v) for v in Path("/proc/loadavg").read_text().split()[:3]]
 
 
 def write_trajectory(path: Path) -> Path:
@@ -395,41 +383,21 @@ def main(*, duration_s: float, rate_hz: float, delays_s: list[float], state_rate
     sys.stdout.write(format_table(runs))
     passed = all(v["pass"] for r in runs for v in r["targets"].values())
     print("ALL TARGETS PASS" if passed else "SOME TARGETS FAIL")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(
-        json.dumps(
-            {
-                "machine": {
-                    "python": platform.python_version(),
-                    "processor": platform.machine(),
-                    "cpus": os.cpu_count(),
-                },
-                "config": {
-                    "duration_s": duration_s,
-                    "rate_hz": rate_hz,
-                    "state_rate_hz": state_rate_hz,
-                    "warmup_s": WARMUP_S,
-                    "delays_s": delays_s,
-                },
-                "runs": runs,
-                "pass": passed,
+    write_results(
+        out,
+        {
+            "config": {
+                "duration_s": duration_s,
+                "rate_hz": rate_hz,
+                "state_rate_hz": state_rate_hz,
+                "warmup_s": WARMUP_S,
+                "delays_s": delays_s,
             },
-            indent=1,
-        )
-        + "\n"
+            "runs": runs,
+            "pass": passed,
+        },
     )
-    print(f"wrote {out}")
     return 0 if passed else 1
-
-
-def _delays(text: str) -> list[float]:
-    try:
-        values = [float(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--delays takes seconds, comma-separated, got {text!r}") from None
-    if not values or not all(0.0 <= v <= 10.0 for v in values):
-        raise argparse.ArgumentTypeError(f"--delays must be round trips in [0, 10] s, got {text!r}")
-    return values
 
 
 if __name__ == "__main__":
@@ -440,7 +408,7 @@ if __name__ == "__main__":
     parser.add_argument("--rate-hz", type=float, default=1000.0, help="leader sample rate (default 1000)")
     parser.add_argument(
         "--delays",
-        type=_delays,
+        type=delays_argument,
         default=[0.0, 0.25],
         help="round-trip delays, s, comma-separated (default 0,0.25)",
     )

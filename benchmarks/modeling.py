@@ -13,8 +13,6 @@
 from __future__ import annotations
 
 import argparse
-import json
-import platform
 import sys
 import tempfile
 import time
@@ -23,6 +21,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from common import report_budgets
 
 from modeling.bpr import FeatureScaler
 from modeling.fitting import fit_user_model
@@ -70,27 +70,7 @@ def main(shared: Path) -> int:
         ("LOUO curve, wp, 7 users × 50 subsets", louo_s, 60.0, "s"),
         ("s*(d) lookup from a loaded model", lookup_us, 20.0, "µs"),
     ]
-    print(f"{'benchmark':40s} {'measured':>10s} {'budget':>8s}  ok")
-    for name, value, budget, unit in rows:
-        print(
-            f"{name:40s} {value:8.3g} {unit:2s} {budget:6g} {unit:2s}  {'yes' if value <= budget else 'NO'}"
-        )
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(
-        json.dumps(
-            {
-                "machine": {"python": platform.python_version(), "processor": platform.machine()},
-                "results": [
-                    {"name": n, "value": v, "unit": u, "budget": b, "within_budget": v <= b}
-                    for n, v, b, u in rows
-                ],
-            },
-            indent=1,
-        )
-        + "\n"
-    )
-    print(f"wrote {RESULTS}")
-    return 0 if all(v <= b for _, v, b, _ in rows) else 1
+    return report_budgets(rows, RESULTS, name_width=40)
 
 
 if __name__ == "__main__":

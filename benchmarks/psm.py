@@ -36,11 +36,9 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import logging
 import math
 import os
-import platform
 import re
 import signal
 import subprocess
@@ -56,7 +54,7 @@ import numpy as np
 # modeling package: put the repository first
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from loop_latency import cpu_s, loadavg
+from common import cpu_s, loadavg, write_results
 
 from robots.base import Setpoint
 from robots.psm import kinematics
@@ -405,33 +403,23 @@ def main(*, duration_s: float, ik_cycles: int, cold: int, camera_hz: float, out:
     sys.stdout.write(format_table(ik, cycle, runs, verdicts))
     passed = all(v["pass"] for v in verdicts.values())
     print("ALL TARGETS PASS" if passed else "SOME TARGETS FAIL")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(
-        json.dumps(
-            {
-                "machine": {
-                    "python": platform.python_version(),
-                    "processor": platform.machine(),
-                    "cpus": os.cpu_count(),
-                },
-                "loadavg": loadavg(),
-                "config": {
-                    "duration_s": duration_s,
-                    "ik_cycles": ik_cycles,
-                    "cold": cold,
-                    "camera_hz": camera_hz,
-                },
-                "ik": ik,
-                "backend_cycle": cycle,
-                "runs": runs,
-                "targets": verdicts,
-                "pass": passed,
+    write_results(
+        out,
+        {
+            "loadavg": loadavg(),
+            "config": {
+                "duration_s": duration_s,
+                "ik_cycles": ik_cycles,
+                "cold": cold,
+                "camera_hz": camera_hz,
             },
-            indent=1,
-        )
-        + "\n"
+            "ik": ik,
+            "backend_cycle": cycle,
+            "runs": runs,
+            "targets": verdicts,
+            "pass": passed,
+        },
     )
-    print(f"wrote {out}")
     return 0 if passed else 1
 
 

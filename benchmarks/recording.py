@@ -30,7 +30,6 @@ import itertools
 import json
 import logging
 import os
-import platform
 import signal
 import sys
 import tempfile
@@ -44,7 +43,7 @@ from pathlib import Path
 # modeling package: put the repository first
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from loop_latency import cpu_s, loadavg
+from common import cpu_s, loadavg, write_results
 
 from bridges.recording import read_messages
 from teleop_core import keys
@@ -299,11 +298,7 @@ def main(*, duration_s: float, rate_hz: float, flood: int, out: Path) -> int:
     sys.stdout.write(format_table(streams, flooded, targets))
     passed = all(v["pass"] for v in targets.values())
     print("ALL TARGETS PASS" if passed else "SOME TARGETS FAIL")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    machine = {"python": platform.python_version(), "processor": platform.machine(), "cpus": os.cpu_count()}
-    result = {"machine": machine, "streams": streams, "flood": flooded, "targets": targets, "pass": passed}
-    out.write_text(json.dumps(result, indent=1) + "\n")
-    print(f"wrote {out}")
+    write_results(out, {"streams": streams, "flood": flooded, "targets": targets, "pass": passed})
     return 0 if passed else 1
 
 

@@ -17,8 +17,6 @@ Per-call figures are the best of 5 runs of 30 000 calls; the trial end is the be
 
 from __future__ import annotations
 
-import json
-import platform
 import sys
 import time
 from collections.abc import Callable
@@ -27,6 +25,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from common import report_budgets
 
 from robots.cursor2d.config import Cursor2DConfig
 from robots.cursor2d.task import FittsTask
@@ -103,27 +103,7 @@ def main() -> int:
         (f"ReachTask trial end in the lock, {ROWS} rows", end_ms, 0.2, "ms"),
         (f"ReachTask trial metrics off the lock, {ROWS} rows", metrics_ms, 20.0, "ms"),
     ]
-    print(f"{'benchmark':50s} {'measured':>10s} {'budget':>8s}  ok")
-    for name, value, budget, unit in rows:
-        print(
-            f"{name:50s} {value:8.3g} {unit:2s} {budget:6g} {unit:2s}  {'yes' if value <= budget else 'NO'}"
-        )
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(
-        json.dumps(
-            {
-                "machine": {"python": platform.python_version(), "processor": platform.machine()},
-                "results": [
-                    {"name": n, "value": v, "unit": u, "budget": b, "within_budget": v <= b}
-                    for n, v, b, u in rows
-                ],
-            },
-            indent=1,
-        )
-        + "\n"
-    )
-    print(f"wrote {RESULTS}")
-    return 0 if all(v <= b for _, v, b, _ in rows) else 1
+    return report_budgets(rows, RESULTS, name_width=50)
 
 
 if __name__ == "__main__":

@@ -21,10 +21,8 @@ overhead p99 by at most 0.1 ms, and loses no sample. Writes a table to stdout an
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
-import platform
 import signal
 import subprocess
 import sys
@@ -36,7 +34,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository first (see loop_latency)
 
-from loop_latency import ExtraProcess, RunConfig, loadavg, run_one, write_trajectory
+from common import delays_argument, loadavg, write_results
+from loop_latency import ExtraProcess, RunConfig, run_one, write_trajectory
 
 log = logging.getLogger("viewer_cost")
 
@@ -172,13 +171,7 @@ def main(*, duration_s: float, repeats: int, delays_s: list[float], display_hz: 
     sys.stdout.write(format_table(summaries))
     passed = all(t["pass"] for s in summaries for t in s["targets"].values())
     print("ALL TARGETS PASS" if passed else "SOME TARGETS FAIL")
-    out.parent.mkdir(parents=True, exist_ok=True)
     document = {
-        "machine": {
-            "python": platform.python_version(),
-            "processor": platform.machine(),
-            "cpus": os.cpu_count(),
-        },
         "config": {
             "duration_s": duration_s,
             "repeats": repeats,
@@ -190,19 +183,8 @@ def main(*, duration_s: float, repeats: int, delays_s: list[float], display_hz: 
         "summaries": summaries,
         "pass": passed,
     }
-    out.write_text(json.dumps(document, indent=1) + "\n")
-    print(f"wrote {out}")
+    write_results(out, document)
     return 0 if passed else 1
-
-
-def _delays(text: str) -> list[float]:
-    try:
-        values = [float(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--delays takes seconds, comma-separated, got {text!r}") from None
-    if not values or not all(0.0 <= v <= 10.0 for v in values):
-        raise argparse.ArgumentTypeError(f"--delays must be round trips in [0, 10] s, got {text!r}")
-    return values
 
 
 if __name__ == "__main__":
@@ -213,7 +195,7 @@ if __name__ == "__main__":
     parser.add_argument("--repeats", type=int, default=2, help="runs per condition and delay (default 2)")
     parser.add_argument(
         "--delays",
-        type=_delays,
+        type=delays_argument,
         default=[0.0, 0.25],
         help="round-trip delays, s, comma-separated (default 0,0.25)",
     )

@@ -29,6 +29,8 @@ import numpy as np
 # modeling package: put the repository first
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from common import cpu_s, write_results
+
 from teleop_core.bus import BusConfig, open_bus
 from teleop_core.clock import Deadlines
 from teleop_core.demo import free_tcp_port
@@ -37,11 +39,6 @@ from teleop_core.messages import LeaderSample, decode
 RESULTS = Path(__file__).resolve().parent / "results" / "zenoh_floor.json"
 KEY = "telescale/floor/leader/bench/sample"
 WARMUP_S = 1.0
-
-
-def cpu_s(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / 100.0  # utime + stime, in clock ticks of 10 ms
 
 
 def subscriber(endpoint: str, duration_s: float) -> None:
@@ -125,9 +122,7 @@ def main() -> int:
     print(
         f"  cpu, cores            publisher {result['cpu_cores']['publisher']:.3f}   subscriber {result['cpu_cores']['subscriber']:.3f}"
     )
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2))
-    print(f"wrote {args.out}")
+    write_results(args.out, result)
     return 0
 
 
