@@ -356,6 +356,17 @@ def read_messages(path: Path | str) -> Iterator[RecordedMessage]:
             raise _damaged(path, stream, f"a damaged chunk ({_describe(exc)})") from None
 
 
+def recorded_session(path: Path, metadata: Mapping[str, Mapping[str, str]] | None = None) -> str | None:
+    """The session a recording was made in: its ``session`` metadata, else its first message's key;
+    None if it says neither. ``metadata``: the file's, if already read."""
+    session = (read_metadata(path) if metadata is None else metadata).get("session", {}).get("session")
+    if session is not None:
+        return session
+    first = next(iter(read_messages(path)), None)
+    parts = None if first is None else keys.parse(first.topic)
+    return None if parts is None else parts.session
+
+
 def read_metadata(path: Path | str) -> dict[str, dict[str, str]]:
     """The metadata records by name (a later record of a name supersedes an earlier one)."""
     path = Path(path)
@@ -616,8 +627,10 @@ def recorded_trials(
 
 
 def _is_follower_state(topic: str) -> bool:
-    parts = topic.split("/")
-    return len(parts) == 5 and parts[2] == "follower" and parts[4] == "state"
+    parts = keys.parse(topic)
+    return (
+        parts is not None and parts.role == "follower" and parts.topic == "state" and bool(parts.process_id)
+    )
 
 
 def _follower_backend(path: Path, meta: Mapping[str, Mapping[str, str]]) -> str:

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from bridges.recording import RecordedMessage, RecordingError, read_messages, read_metadata
+from bridges.recording import RecordedMessage, RecordingError, read_messages, recorded_session
 from teleop_core import keys
 from teleop_core.messages import FollowerCommand, LeaderSample, Message, message_type_for_key
 
@@ -55,22 +55,11 @@ class ReplayConfig:
             raise ValueError(f"wait_timeout_s must be > 0, got {self.wait_timeout_s}")
 
 
-def rekey(topic: str, session: str) -> str:
-    """``topic`` moved into ``session``; a topic outside Telescale's keys is kept as it is."""
-    parts = topic.split("/")
-    if len(parts) < 3 or parts[0] != keys.ROOT:
-        return topic
-    return "/".join((keys.ROOT, keys.check_segment(session, "session"), *parts[2:]))
-
-
-def recorded_session(path: Path) -> str:
-    """The session a recording was made in: its session metadata, else its first message's key."""
-    session = read_metadata(path).get("session", {}).get("session")
+def replayed_session(path: Path) -> str:
+    """The session a recording was made in, where a replay goes unless told otherwise."""
+    session = recorded_session(path)
     if session is None:
-        first = next(read_messages(path), None)
-        if first is None or not first.topic.startswith(f"{keys.ROOT}/"):
-            raise RecordingError(f"{path}: the recording names no session and holds no Telescale message")
-        session = first.topic.split("/")[1]
+        raise RecordingError(f"{path}: the recording names no session and holds no Telescale message")
     return session
 
 
@@ -112,7 +101,7 @@ def run_replay(config: ReplayConfig, bus: Bus, stop: threading.Event) -> Counter
         wait_s = due_s - time.monotonic()
         if (wait_s > 0 and stop.wait(wait_s)) or stop.is_set():
             break
-        topic = rekey(message.topic, session)
+        topic = keys.in_session(message.topic, session)
         publisher = publishers.get(topic)
         if publisher is None:
             stream: Stream = "control" if message_type_for_key(topic) in _CONTROL else "event"

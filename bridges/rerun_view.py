@@ -669,8 +669,8 @@ class SessionView:
 
 def _role_and_id(key: str) -> tuple[str, str]:
     """``telescale/<session>/<role>/<id>/<topic>`` → (role, id); ("gateway"/"task", "") otherwise."""
-    parts = key.split("/")
-    return parts[2], parts[3] if len(parts) == 5 else ""
+    parts = keys.parse(key)
+    return ("", "") if parts is None else (parts.role, parts.process_id)
 
 
 def _scalar_columns(values: list[float]) -> Iterable[Any]:
@@ -782,13 +782,10 @@ def recording_session(path: Path) -> tuple[str, SceneHint]:
 
     Reads the metadata first, so a damaged or truncated file fails here, before anything is written.
     """
-    from bridges.recording import read_messages, read_metadata
+    from bridges.recording import read_metadata, recorded_session
 
     metadata = read_metadata(path)
-    session = metadata.get("session", {}).get("session")
-    if session is None:
-        first = next(iter(read_messages(path)), None)
-        session = first.topic.split("/")[1] if first is not None else path.stem
+    session = recorded_session(path, metadata) or path.stem
     return keys.check_segment(session, "session"), scene_from_configs(metadata)
 
 

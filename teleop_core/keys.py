@@ -11,6 +11,7 @@ Wildcards appear only in the subscription helpers (``*_any``, ``session_all``).
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
 
 ROOT = "telescale"
 # the lookahead: Python's "$" also matches before a trailing newline; JSON Schema has no "\Z"
@@ -75,3 +76,32 @@ def alive_any(session: str) -> str:
 
 def session_all(session: str) -> str:
     return _key(session, "**")
+
+
+@dataclass(frozen=True)
+class KeyParts:
+    """A key read back: ``telescale/<session>/<role>/<id>/<topic>``, or ``…/<role>/<topic>`` for
+    the session's gateway and task keys (``process_id`` "")."""
+
+    session: str
+    role: str
+    process_id: str
+    topic: str
+
+
+def parse(key: str) -> KeyParts | None:
+    """The parts of a key of the form built here; None for any other key."""
+    parts = key.split("/")
+    if parts[0] != ROOT or len(parts) not in (4, 5):
+        return None
+    if len(parts) == 5:
+        return KeyParts(parts[1], parts[2], parts[3], parts[4])
+    return KeyParts(parts[1], parts[2], "", parts[3])
+
+
+def in_session(key: str, session: str) -> str:
+    """``key`` moved into ``session`` (a replay into another session); a non-Telescale key is kept."""
+    parts = key.split("/")
+    if len(parts) < 3 or parts[0] != ROOT:
+        return key
+    return _key(session, *parts[2:])

@@ -234,11 +234,8 @@ _SESSION_TOPICS: dict[tuple[str, str], type[Message]] = {
 
 def message_type_for_key(key: str) -> type[Message] | None:
     """The type of the messages published on ``key``, or None for a key Telescale does not define."""
-    parts = key.split("/")
-    if parts[0] != keys.ROOT:
+    parts = keys.parse(key)
+    if parts is None:
         return None
-    if len(parts) == 5:
-        return _DEVICE_TOPICS.get((parts[2], parts[4]))
-    if len(parts) == 4:
-        return _SESSION_TOPICS.get((parts[2], parts[3]))
-    return None
+    topics = _DEVICE_TOPICS if parts.process_id else _SESSION_TOPICS
+    return topics.get((parts.role, parts.topic))

@@ -181,13 +181,13 @@ def _recover(args: argparse.Namespace) -> int:
 
 def _replay(args: argparse.Namespace) -> int:
     from bridges.recording import RecordingError
-    from bridges.replay import ReplayConfig, recorded_session, run_replay
+    from bridges.replay import ReplayConfig, replayed_session, run_replay
     from teleop_core.bus import open_bus
     from teleop_core.clock import stop_on_signals
 
     try:
         if args.session is None:
-            args.session = recorded_session(args.recording)
+            args.session = replayed_session(args.recording)
         config = ReplayConfig(
             path=args.recording,
             bus=bus_config(args),

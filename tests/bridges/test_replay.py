@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from bridges.recording import RecordingWriter
-from bridges.replay import ReplayConfig, is_leader_sample, rekey
+from bridges.replay import ReplayConfig, is_leader_sample
 from teleop_core import keys
 from teleop_core.bus import BusConfig
 from teleop_core.demo import free_tcp_port, loopback_role_args, telescale_command
@@ -20,12 +20,14 @@ T0_NS = 1_800_000_000_000_000_000
 OLD = "recorded"
 
 
-def test_rekey_moves_telescale_keys_into_the_new_session_and_keeps_others() -> None:
-    assert rekey("telescale/old/leader/leader/sample", "new") == "telescale/new/leader/leader/sample"
-    assert rekey("telescale/old/gateway/status", "new") == "telescale/new/gateway/status"
-    assert rekey("elsewhere/a/b", "new") == "elsewhere/a/b"
+def test_a_replay_moves_telescale_keys_into_the_new_session_and_keeps_others() -> None:
+    assert (
+        keys.in_session("telescale/old/leader/leader/sample", "new") == "telescale/new/leader/leader/sample"
+    )
+    assert keys.in_session("telescale/old/gateway/status", "new") == "telescale/new/gateway/status"
+    assert keys.in_session("elsewhere/a/b", "new") == "elsewhere/a/b"
     with pytest.raises(ValueError, match="session must be"):
-        rekey("telescale/old/task/events", "Bad Session")
+        keys.in_session("telescale/old/task/events", "Bad Session")
     assert is_leader_sample("telescale/old/leader/l2/sample")
     assert not is_leader_sample("telescale/old/leader/l2/feedback")
     assert not is_leader_sample("telescale/old/follower/f/command")
@@ -106,7 +108,7 @@ def test_every_channel_is_republished_verbatim_in_order_into_the_new_session(
     received = _replay_into_probe(
         roles, open_probe, session_name, path, "--session", session_name, "--speed", "4"
     )
-    expected = _by_topic([(rekey(topic, session_name), payload) for topic, payload in sent])
+    expected = _by_topic([(keys.in_session(topic, session_name), payload) for topic, payload in sent])
     assert _by_topic(received) == expected  # each topic complete, unchanged, in its order
     assert f"replayed {len(sent)} messages on 3 topics into session {session_name}" in roles.log("replay")
 

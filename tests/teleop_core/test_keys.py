@@ -59,3 +59,12 @@ def test_bad_segments_are_rejected_naming_what_and_value(bad: str) -> None:
 def test_each_builder_validates_each_segment(build, what: str) -> None:
     with pytest.raises(ValueError, match=f"^{what} must be"):
         build("Bad/Id")
+
+
+def test_parse_reads_back_the_keys_built_here() -> None:
+    assert keys.parse(keys.leader_sample("s1", "l1")) == keys.KeyParts("s1", "leader", "l1", "sample")
+    assert keys.parse(keys.follower_camera("s1", "f1")) == keys.KeyParts("s1", "follower", "f1", "camera")
+    assert keys.parse(keys.gateway_status("s1")) == keys.KeyParts("s1", "gateway", "", "status")
+    assert keys.parse(keys.task_events("s1")) == keys.KeyParts("s1", "task", "", "events")
+    for other in ("elsewhere/s1/leader/l1/sample", "telescale/s1", "telescale/s1/a/b/c/d"):
+        assert keys.parse(other) is None
