@@ -57,13 +57,13 @@ class LiveViewConfig:
 def viewer_bus(config: LiveViewConfig) -> BusConfig:
     """The viewer's bus: Zenoh ingress downsampling of the session's fast streams and timestamping
     (each sample stamped on arrival: the ``log_time``, as the recorder's); the user's ``--cfg`` last."""
-    prefix = keys.session_all(config.bus.session).removesuffix("**")  # subscription-side patterns only
+    session = config.bus.session
     rates_hz = {
-        "leader/*/sample": SAMPLE_HZ,
-        "follower/*/command": 2 * config.display_hz,
-        "leader/*/feedback": FEEDBACK_HZ,
+        keys.every_device(session, "leader", "sample"): SAMPLE_HZ,
+        keys.every_device(session, "follower", "command"): 2 * config.display_hz,
+        keys.every_device(session, "leader", "feedback"): FEEDBACK_HZ,
     }
-    rules = [{"key_expr": prefix + pattern, "freq": hz} for pattern, hz in rates_hz.items()]
+    rules = [{"key_expr": key_expr, "freq": hz} for key_expr, hz in rates_hz.items()]
     downsampling = [{"flows": ["ingress"], "messages": ["put"], "rules": rules}]
     ours = (f"downsampling:{json.dumps(downsampling)}", "timestamping/enabled:true")
     return dataclasses.replace(config.bus, overrides=(*ours, *config.bus.overrides))

@@ -5,7 +5,7 @@ Form: ``telescale/<session>/<role>/<id>/<topic>`` for leaders and followers, and
 session (a second pair runs in its own session); ``…/config/<role>/<id>`` (queryables) and
 ``…/alive/<role>/<id>`` (liveliness tokens) for every process. Segments are lowercase ``[a-z0-9_-]``, validated
 here, so a typo in a session or device id fails at start-up, not as silence on the bus.
-Wildcards appear only in the subscription helpers (``*_any``, ``session_all``).
+Wildcards appear only in the subscription helpers (``*_any``, ``every_device``, ``session_all``).
 """
 
 from __future__ import annotations
@@ -72,6 +72,11 @@ def alive(session: str, role: str, process_id: str) -> str:
 
 def alive_any(session: str) -> str:
     return _key(session, "alive", "**")
+
+
+def every_device(session: str, role: str, topic: str) -> str:
+    """``topic`` of every ``role`` process of a session, e.g. all leaders' samples (subscriptions only)."""
+    return _key(session, check_segment(role, "role"), "*", check_segment(topic, "topic"))
 
 
 def session_all(session: str) -> str:

@@ -68,3 +68,9 @@ def test_parse_reads_back_the_keys_built_here() -> None:
     assert keys.parse(keys.task_events("s1")) == keys.KeyParts("s1", "task", "", "events")
     for other in ("elsewhere/s1/leader/l1/sample", "telescale/s1", "telescale/s1/a/b/c/d"):
         assert keys.parse(other) is None
+
+
+def test_every_device_is_a_wildcard_over_the_process_ids() -> None:
+    assert keys.every_device("s1", "leader", "sample") == "telescale/s1/leader/*/sample"
+    with pytest.raises(ValueError, match="topic must be"):
+        keys.every_device("s1", "leader", "a/b")
