@@ -1,20 +1,18 @@
 """A recorded ``telescale demo``: its trials table from the recording, and its operator replayed.
 
-One demo (about 25 s) is recorded for the module. ``telescale trials --from events`` on the
-recording must give the table the live demo printed, and the default table, recomputed from the
-recorded states and clicks, must be close to it (as must a recorded PSM demo's), also from a salvaged
-file without the trial_end event. Then ``telescale replay --only leader`` drives a fresh gateway at
-another delay and a fresh follower in a new session, and that follower must finish the trial.
+One demo (about 25 s, the ``recorded_demo`` fixture) is recorded for the bridge tests. ``telescale
+trials --from events`` on the recording must give the table the live demo printed, and the default
+table, recomputed from the recorded states and clicks, must be close to it (as must a recorded PSM
+demo's), also from a salvaged file without the trial_end event. Then ``telescale replay --only
+leader`` drives a fresh gateway at another delay and a fresh follower in a new session, and that
+follower must finish the trial.
 """
 
 from __future__ import annotations
 
-import contextlib
 import csv
-import os
-import signal
 import subprocess
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -26,47 +24,21 @@ from teleop_core.messages import FollowerState, LeaderSample, TaskEvent, decode
 
 pytestmark = pytest.mark.timeout(200)
 
-SEED = "1"
-
-
-@pytest.fixture(scope="module")
-def demo_recording(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, Path]]:
-    """(recording, live trials CSV) of one recorded demo trial at 250 ms, scale 0.4."""
-    folder = tmp_path_factory.mktemp("demo")
-    recording, live = folder / "demo.mcap", folder / "live.csv"
-    argv = ["demo", "--delay", "0.25", "--scale", "0.4", "--seed", SEED, "--record", str(recording)]
-    with (folder / "demo.log").open("wb") as log:
-        process = subprocess.Popen(
-            telescale_command(*argv, "--out", str(live)),
-            stdin=subprocess.DEVNULL,
-            stdout=subprocess.DEVNULL,
-            stderr=log,
-            start_new_session=True,
-        )
-    try:
-        returncode = process.wait(timeout=150)
-    finally:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(process.pid, signal.SIGKILL)  # whatever it left behind, if it failed
-        process.wait()
-    assert returncode == 0, (folder / "demo.log").read_text(errors="replace")[-3000:]
-    yield recording, live
-
 
 def _rows(path: Path) -> list[dict[str, str]]:
     with path.open(newline="") as handle:
         return list(csv.DictReader(handle))
 
 
-def test_the_recording_holds_the_session_and_its_configuration(demo_recording: tuple[Path, Path]) -> None:
-    recording, _ = demo_recording
+def test_the_recording_holds_the_session_and_its_configuration(recorded_demo: tuple[Path, Path, str]) -> None:
+    recording, _, seed = recorded_demo
     meta = read_metadata(recording)
     assert {k: meta["session"][k] for k in ("user", "trials", "delay_s", "scale", "seed")} == {
-        "user": f"sim{SEED}",
+        "user": f"sim{seed}",
         "trials": "1",
         "delay_s": "0.25",
         "scale": "0.4",
-        "seed": SEED,
+        "seed": seed,
     }
     assert meta["config/gateway/gateway"]["config.forward.delay_s"] == "0.125"
     assert meta["config/gateway/gateway"]["config.policy.name"] == "fixed"
@@ -76,9 +48,9 @@ def test_the_recording_holds_the_session_and_its_configuration(demo_recording: t
     assert {LeaderSample, FollowerState, TaskEvent} <= types and None not in types
 
 
-def test_the_recording_runs_to_the_end_of_the_task(demo_recording: tuple[Path, Path]) -> None:
+def test_the_recording_runs_to_the_end_of_the_task(recorded_demo: tuple[Path, Path, str]) -> None:
     # the demo stops the recorder only after the roles: the follower's last events are in the file
-    recording, _ = demo_recording
+    recording, _, _ = recorded_demo
     kinds = [
         decode(m.payload, TaskEvent).kind for m in read_messages(recording) if m.message_type is TaskEvent
     ]
@@ -87,9 +59,9 @@ def test_the_recording_runs_to_the_end_of_the_task(demo_recording: tuple[Path, P
 
 
 def test_trials_from_the_recorded_events_equal_the_live_table(
-    demo_recording: tuple[Path, Path], tmp_path: Path
+    recorded_demo: tuple[Path, Path, str], tmp_path: Path
 ) -> None:
-    recording, live = demo_recording
+    recording, live, _ = recorded_demo
     out = tmp_path / "recorded.csv"
     result = subprocess.run(
         telescale_command("trials", str(recording), "--from", "events", "--out", str(out)),
@@ -171,15 +143,15 @@ def _assert_recomputed_close(recording: Path, live: Path, out: Path) -> None:
 
 
 def test_trials_recomputed_from_the_recording_are_close_to_the_live_table(
-    demo_recording: tuple[Path, Path], tmp_path: Path
+    recorded_demo: tuple[Path, Path, str], tmp_path: Path
 ) -> None:
-    recording, live = demo_recording
+    recording, live, _ = recorded_demo
     _assert_recomputed_close(recording, live, tmp_path / "recomputed.csv")
 
 
 def test_3d_trials_recomputed_from_a_recorded_psm_demo_are_close_to_the_live_table(tmp_path: Path) -> None:
     recording, live = tmp_path / "psm.mcap", tmp_path / "live.csv"
-    argv = ["demo", "--follower", "psm-mujoco", "--delay", "0.25", "--scale", "0.4", "--seed", SEED]
+    argv = ["demo", "--follower", "psm-mujoco", "--delay", "0.25", "--scale", "0.4", "--seed", "1"]
     result = subprocess.run(
         telescale_command(*argv, "--record", str(recording), "--out", str(live)),
         stdin=subprocess.DEVNULL,
@@ -193,9 +165,9 @@ def test_3d_trials_recomputed_from_a_recorded_psm_demo_are_close_to_the_live_tab
 
 
 def test_a_recorded_operator_replayed_drives_a_fresh_gateway_and_follower(
-    demo_recording: tuple[Path, Path], roles, open_probe, session_name: str
+    recorded_demo: tuple[Path, Path, str], roles, open_probe, session_name: str
 ) -> None:
-    recording, _ = demo_recording
+    recording, _, seed = recorded_demo
     recorded_samples = sum(1 for m in read_messages(recording) if m.message_type is LeaderSample)
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     probe = open_probe(session=session_name, listen=(endpoint,))
@@ -205,7 +177,7 @@ def test_a_recorded_operator_replayed_drives_a_fresh_gateway_and_follower(
     roles.start(
         "follower",
         telescale_command(
-            "follower", "--backend", "cursor2d", "-o", "trials=1", "-o", f"seed={SEED}", *common
+            "follower", "--backend", "cursor2d", "-o", "trials=1", "-o", f"seed={seed}", *common
         ),
     )
     roles.start("gateway", telescale_command("gateway", "--delay", "0.5", "--scale", "0.4", *common))
@@ -250,9 +222,9 @@ def _trials(*argv: str) -> subprocess.CompletedProcess[str]:
 
 
 def test_a_salvaged_recording_gives_its_finished_trials_and_names_the_cut_off_one(
-    demo_recording: tuple[Path, Path], tmp_path: Path
+    recorded_demo: tuple[Path, Path, str], tmp_path: Path
 ) -> None:
-    recording, _ = demo_recording
+    recording, _, seed = recorded_demo
     full = _trials(str(recording))
     assert full.returncode == 0, full.stderr
     # the follower's trial_end never reached the file: the recomputed table does not need it
@@ -266,7 +238,7 @@ def test_a_salvaged_recording_gives_its_finished_trials_and_names_the_cut_off_on
     # no metadata (the follower's configuration never reached the recorder): the task from the states
     no_meta = tmp_path / "no_meta.mcap"
     _copy(recording, no_meta, lambda event, _: True, metadata=False)
-    from_data = _trials(str(no_meta), "--user", f"sim{SEED}")
+    from_data = _trials(str(no_meta), "--user", f"sim{seed}")
     assert from_data.returncode == 0, from_data.stderr
     assert from_data.stdout == full.stdout
     # cut after the 4th click: no row, and the log says which trial and how far it got

@@ -45,22 +45,16 @@ def verify(rrd: Path) -> subprocess.CompletedProcess[str]:
     )
 
 
-@pytest.fixture(scope="module")
-def recorded_demo(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """One delayed demo trial (250 ms round trip, scale 0.4) recorded by ``telescale demo --record``."""
-    out = tmp_path_factory.mktemp("demo") / "demo.mcap"
-    demo = ("demo", "--delay", "0.25", "--scale", "0.4", "--seed", "2", "--record", str(out))
-    result = subprocess.run(telescale_command(*demo), capture_output=True, text=True, timeout=180)
-    assert result.returncode == 0, result.stderr[-3000:]
-    return out
+@pytest.fixture
+def demo_file(recorded_demo: tuple[Path, Path, str]) -> Path:
+    """The recording of the shared delayed demo trial (250 ms round trip, scale 0.4)."""
+    return recorded_demo[0]
 
 
-def test_a_recorded_demo_viewed_offline_verifies_and_shows_the_delay(
-    recorded_demo: Path, tmp_path: Path
-) -> None:
+def test_a_recorded_demo_viewed_offline_verifies_and_shows_the_delay(demo_file: Path, tmp_path: Path) -> None:
     rrd_path = tmp_path / "demo.rrd"
     result = subprocess.run(
-        telescale_command("view", str(recorded_demo), "--save", str(rrd_path)),
+        telescale_command("view", str(demo_file), "--save", str(rrd_path)),
         capture_output=True,
         text=True,
         timeout=120,
@@ -71,7 +65,7 @@ def test_a_recorded_demo_viewed_offline_verifies_and_shows_the_delay(
     assert checked.returncode == 0, checked.stderr
 
     rrd = Rrd(rrd_path)
-    session = read_metadata(recorded_demo)["session"]["session"]
+    session = read_metadata(demo_file)["session"]["session"]
     assert [(r.application_id, r.recording_id) for r in rrd.recordings] == [("telescale", session)]
     assert len(rrd.blueprints) == 1
     for entity in PATHS:
@@ -128,7 +122,7 @@ def test_a_recorded_psm_demo_is_viewed_as_the_3d_scene_with_the_endoscope(tmp_pa
 
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")
 def test_connect_sends_the_view_to_a_running_viewer(
-    recorded_demo: Path, roles, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    demo_file: Path, roles, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     # a headless stand-in for a viewer: rerun's own gRPC server, saving what it receives
     monkeypatch.setenv("CI", "true")  # the rerun CLI writes no analytics configuration
@@ -137,7 +131,7 @@ def test_connect_sends_the_view_to_a_running_viewer(
     roles.wait_log("rerun", "Listening for gRPC connections", timeout_s=60.0)
     url = f"rerun+http://127.0.0.1:{port}/proxy"
     result = subprocess.run(
-        telescale_command("view", str(recorded_demo), "--connect", url),
+        telescale_command("view", str(demo_file), "--connect", url),
         capture_output=True,
         text=True,
         timeout=120,
@@ -146,9 +140,7 @@ def test_connect_sends_the_view_to_a_running_viewer(
     roles.processes["rerun"].send_signal(signal.SIGINT)  # it writes what it holds and exits
     roles.processes["rerun"].wait(30)
     reader = rerun.chunk.RrdReader(received)  # written by a server stopped by a signal: no footer
-    assert [r.recording_id for r in reader.recordings()] == [
-        read_metadata(recorded_demo)["session"]["session"]
-    ]
+    assert [r.recording_id for r in reader.recordings()] == [read_metadata(demo_file)["session"]["session"]]
     assert len(reader.blueprints()) == 1
     entities = {chunk.entity_path for chunk in reader.stream().collect().stream()}
     assert {"/gateway/rtt_ms", "/task/targets", *(f"/{p}/path" for p in PATHS)} <= entities
@@ -198,10 +190,10 @@ def _one_line_error(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
 
 
 def test_damaged_recordings_are_one_line_saying_what_can_be_rescued(
-    recorded_demo: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    demo_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "out.rrd"
-    data = recorded_demo.read_bytes()
+    data = demo_file.read_bytes()
     truncated = tmp_path / "truncated.mcap"
     truncated.write_bytes(data[: len(data) // 2])
     err = _one_line_error(["view", str(truncated), "--save", str(out)], capsys)
@@ -209,7 +201,7 @@ def test_damaged_recordings_are_one_line_saying_what_can_be_rescued(
     assert not out.exists()
 
     # a chunk damaged in the middle, found only while converting: the partial view is not left behind
-    with recorded_demo.open("rb") as stream:
+    with demo_file.open("rb") as stream:
         chunks = make_reader(stream).get_summary().chunk_indexes
     chunk = chunks[len(chunks) // 2]
     middle = chunk.chunk_start_offset + chunk.chunk_length // 2
@@ -230,9 +222,9 @@ def test_damaged_recordings_are_one_line_saying_what_can_be_rescued(
 
 
 def test_impossible_sinks_are_one_line(
-    recorded_demo: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+    demo_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    copy = shutil.copy(recorded_demo, tmp_path / "copy.mcap")
+    copy = shutil.copy(demo_file, tmp_path / "copy.mcap")
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     err = _one_line_error(["view", str(copy)], capsys)  # --spawn is the default
