@@ -1,6 +1,6 @@
 """Bayesian polynomial regression with the conjugate Normal-Inverse-Gamma prior (ERRATA.md, corrected).
 
-Model, with φ(s, d) = [1, s, d, s², s·d, d²] on inputs scaled to [−1, 1]::
+Model, with φ(s, d) = [1, s, d, s², s·d, d²] on inputs scaled to [−1, 1] (s: the scale, or its log)::
 
     y | β, σ² ~ N(Φβ, σ² I),   β | σ² ~ N(m, σ² V),   1/σ² ~ Gamma(shape b/2, rate a/2)
 
@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import cached_property
+from typing import Any, Literal, get_args
 
 import numpy as np
 import scipy.linalg
@@ -22,6 +23,8 @@ import scipy.stats
 N_FEATURES = 6
 _RANK_TOL = 1e-8
 FEATURE_NAMES: tuple[str, ...] = ("1", "s", "d", "s^2", "s*d", "d^2")
+ScaleFeature = Literal["linear", "log"]
+SCALE_FEATURES: tuple[str, ...] = get_args(ScaleFeature)
 
 
 class ImproperPosteriorError(ValueError):
@@ -33,11 +36,15 @@ class FeatureScaler:
     """Affine map of (scale, delay) onto [−1, 1]², fixed once from the training design.
 
     The fitted surface is the same with or without it; the Gram matrix is far better conditioned
-    (raw delays near 0 make s², s·d and d² nearly collinear with 1).
+    (raw delays near 0 make s², s·d and d² nearly collinear with 1). ``scale_feature`` "linear" (the
+    paper) maps the scale itself; "log" maps log(scale), so the surface is a quadratic in log(s):
+    the studied scales (0.1 … 1.0) are roughly log-spaced, and a performance peak at a small scale
+    is narrow in s but not in log(s).
     """
 
     scale_range: tuple[float, float]
     delay_range_s: tuple[float, float]
+    scale_feature: ScaleFeature = "linear"
 
     def __post_init__(self) -> None:
         for name, (lo, hi) in (("scale_range", self.scale_range), ("delay_range_s", self.delay_range_s)):
@@ -46,36 +53,67 @@ class FeatureScaler:
                     f"FeatureScaler.{name} must be finite with hi > lo (need at least two distinct values), "
                     f"got ({lo}, {hi})"
                 )
+        if self.scale_feature not in SCALE_FEATURES:
+            raise ValueError(
+                f"scale feature must be one of {', '.join(SCALE_FEATURES)}, got {self.scale_feature!r}"
+            )
+        if self.scale_feature == "log" and self.scale_range[0] <= 0:
+            raise ValueError(f"the log scale feature needs scales > 0, got scale_range {self.scale_range}")
 
     @classmethod
-    def from_data(cls, scale: np.ndarray, delay_s: np.ndarray) -> FeatureScaler:
+    def from_data(
+        cls, scale: np.ndarray, delay_s: np.ndarray, scale_feature: ScaleFeature = "linear"
+    ) -> FeatureScaler:
         return cls(
-            (float(np.min(scale)), float(np.max(scale))), (float(np.min(delay_s)), float(np.max(delay_s)))
+            (float(np.min(scale)), float(np.max(scale))),
+            (float(np.min(delay_s)), float(np.max(delay_s))),
+            scale_feature,
         )
 
+    def scaled_scale(self, scale: np.ndarray | float) -> np.ndarray:
+        """The scale feature in [−1, 1] over scale_range (linear in s, or in log(s))."""
+        scale = np.asarray(scale, dtype=float)
+        lo, hi = self.scale_range
+        if self.scale_feature == "log":
+            if np.any(scale <= 0):
+                raise ValueError("the log scale feature needs scales > 0")
+            scale, lo, hi = np.log(scale), math.log(lo), math.log(hi)
+        return (2.0 * scale - (lo + hi)) / (hi - lo)
+
+    def scaled_delay(self, delay_s: np.ndarray | float) -> np.ndarray:
+        lo, hi = self.delay_range_s
+        return (2.0 * np.asarray(delay_s, dtype=float) - (lo + hi)) / (hi - lo)
+
     def scaled(self, scale: np.ndarray | float, delay_s: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
-        (s_lo, s_hi), (d_lo, d_hi) = self.scale_range, self.delay_range_s
-        s = (2.0 * np.asarray(scale, dtype=float) - (s_lo + s_hi)) / (s_hi - s_lo)
-        d = (2.0 * np.asarray(delay_s, dtype=float) - (d_lo + d_hi)) / (d_hi - d_lo)
-        return s, d
+        return self.scaled_scale(scale), self.scaled_delay(delay_s)
 
     def unscale_scale(self, s_scaled: np.ndarray | float) -> np.ndarray:
-        s_lo, s_hi = self.scale_range
-        return (np.asarray(s_scaled, dtype=float) * (s_hi - s_lo) + (s_lo + s_hi)) / 2.0
+        """The inverse of ``scaled_scale``."""
+        lo, hi = self.scale_range
+        if self.scale_feature == "log":
+            lo, hi = math.log(lo), math.log(hi)
+        unscaled = (np.asarray(s_scaled, dtype=float) * (hi - lo) + (lo + hi)) / 2.0
+        return np.exp(unscaled) if self.scale_feature == "log" else unscaled
 
     def features(self, scale: np.ndarray | float, delay_s: np.ndarray | float) -> np.ndarray:
         """Design matrix, shape (..., 6), for broadcastable scale and delay arrays."""
         s, d = np.broadcast_arrays(*self.scaled(scale, delay_s))
         return np.stack([np.ones_like(s), s, d, s * s, s * d, d * d], axis=-1)
 
-    def to_json(self) -> dict[str, list[float]]:
-        return {"scale": list(self.scale_range), "latency_s": list(self.delay_range_s)}
+    def to_json(self) -> dict[str, Any]:
+        obj: dict[str, Any] = {"scale": list(self.scale_range), "latency_s": list(self.delay_range_s)}
+        if self.scale_feature != "linear":
+            # linear is written as before (no key), so files from before the option are unchanged
+            obj["scale_feature"] = self.scale_feature
+        return obj
 
     @classmethod
-    def from_json(cls, obj: dict[str, list[float]]) -> FeatureScaler:
+    def from_json(cls, obj: dict[str, Any]) -> FeatureScaler:
+        """Without a ``scale_feature`` key (every file from before the option) the feature is linear."""
         return cls(
             (float(obj["scale"][0]), float(obj["scale"][1])),
             (float(obj["latency_s"][0]), float(obj["latency_s"][1])),
+            obj.get("scale_feature", "linear"),
         )
 
 

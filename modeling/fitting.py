@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from modeling.bpr import NIG, FeatureScaler, ImproperPosteriorError
+from modeling.bpr import NIG, FeatureScaler, ImproperPosteriorError, ScaleFeature
 from modeling.model_file import ScaleModel
 from modeling.optimal import WP, Candidates, WPNormalisation, direction, metric_values
 from modeling.priors import DEFAULT_REGULARISERS, fit_informative_prior, noninformative_posterior
@@ -38,12 +38,18 @@ class PreparedData:
 
 
 def prepare(
-    frame: pd.DataFrame, metric: str, *, w: float = 0.5, reference: pd.DataFrame | None = None
+    frame: pd.DataFrame,
+    metric: str,
+    *,
+    w: float = 0.5,
+    reference: pd.DataFrame | None = None,
+    scale_feature: ScaleFeature = "linear",
 ) -> PreparedData:
     """Every user's (Φ, y), with one feature scaling and one WP normalisation.
 
-    Feature scaling spans the design of the whole frame (inputs only). WP z-scores are pooled over
-    reference (default: the whole frame, i.e. all training users).
+    Feature scaling spans the design of the whole frame (inputs only); ``scale_feature`` is
+    ``FeatureScaler``'s (linear: the paper). WP z-scores are pooled over reference (default: the
+    whole frame, i.e. all training users).
     """
     try:
         direction(metric)
@@ -52,7 +58,9 @@ def prepare(
         normalisation = (
             WPNormalisation.pooled(frame if reference is None else reference) if metric == WP else None
         )
-        scaler = FeatureScaler.from_data(frame["scale"].to_numpy(float), frame["latency_s"].to_numpy(float))
+        scaler = FeatureScaler.from_data(
+            frame["scale"].to_numpy(float), frame["latency_s"].to_numpy(float), scale_feature
+        )
     except ValueError as exc:
         raise FitError(str(exc)) from None
     frames = {str(u): g for u, g in frame.groupby("user", sort=True)}
@@ -112,17 +120,24 @@ def fit_user_model(
     user: str,
     *,
     metric: str,
+    task: str = "cursor2d",
     w: float = 0.5,
     prior: str = "informative",
     candidates: Candidates | None = None,
+    scale_feature: ScaleFeature = "linear",
 ) -> ScaleModel:
-    """Fit one user's model (informative prior from every other user in the frame)."""
-    data = prepare(frame, metric, w=w)
+    """Fit one user's model (informative prior from every other user in the frame).
+
+    ``task`` is the follower backend the trials were run on; the gateway refuses a model of another.
+    ``scale_feature``: the surface is a quadratic in the scale ("linear", the paper) or in its log.
+    """
+    data = prepare(frame, metric, w=w, scale_feature=scale_feature)
     posterior, description = posterior_for(data, user, prior=prior)
     own = data.frames[user]
     delays = own["latency_s"].to_numpy(float)
     return ScaleModel.build(
         user=user,
+        task=task,
         metric=metric,
         w=data.w,
         normalisation=data.normalisation,

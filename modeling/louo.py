@@ -14,7 +14,7 @@ from collections.abc import Callable, Iterable, Sequence
 import numpy as np
 import pandas as pd
 
-from modeling.bpr import N_FEATURES, batch_posterior_means
+from modeling.bpr import N_FEATURES, ScaleFeature, batch_posterior_means
 from modeling.fitting import prepare
 from modeling.priors import (
     DEFAULT_REGULARISERS,
@@ -36,8 +36,12 @@ def louo_curve(
     seed: int = 0,
     regularisers: Sequence[float] = DEFAULT_REGULARISERS,
     progress: Callable[[Iterable[str]], Iterable[str]] = iter,
+    scale_feature: ScaleFeature = "linear",
 ) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """(summary per n, detail per user and n). MSE in metric units (z-units for 'wp')."""
+    """(summary per n, detail per user and n). MSE in metric units (z-units for 'wp').
+
+    ``scale_feature``: the surface is a quadratic in the scale (linear, the paper) or in its log.
+    """
     users = sorted(frame["user"].astype(str).unique())
     if len(users) < 3:
         raise ValueError(f"leave-one-user-out needs at least 3 users (2 for the prior), got {len(users)}")
@@ -45,7 +49,9 @@ def louo_curve(
     detail = []
     for user in progress(users):
         # WP z-scores come from the other users only, so the held-out outcomes never leak in
-        data = prepare(frame, metric, w=w, reference=frame[frame["user"] != user])
+        data = prepare(
+            frame, metric, w=w, reference=frame[frame["user"] != user], scale_feature=scale_feature
+        )
         others = [u for u in users if u != user]
         prior = fit_informative_prior(data.datasets(others), regularisers=regularisers).prior
         Phi, y = data.features[user], data.values[user]

@@ -23,7 +23,7 @@ from modeling.optimal import Candidates, OptimalScale, WPNormalisation, best_sca
 from modeling.trials import write_text_atomic
 
 MODEL_FORMAT = "telescale-scale-model"
-MODEL_VERSION = 1
+MODEL_VERSION = 2  # 2: the task the trials were run on
 TABLE_STEP_S = 0.001
 
 
@@ -39,6 +39,7 @@ class ScaleChoice(NamedTuple):
 @dataclass(frozen=True)
 class ScaleModel:
     user: str
+    task: str  # the follower backend whose task the trials were run on, e.g. "cursor2d"
     metric: str
     w: float | None
     normalisation: WPNormalisation | None
@@ -66,6 +67,7 @@ class ScaleModel:
         cls,
         *,
         user: str,
+        task: str,
         metric: str,
         w: float | None,
         normalisation: WPNormalisation | None,
@@ -83,7 +85,7 @@ class ScaleModel:
         grid = np.linspace(lo, hi, n)
         table = best_scales(posterior.m, scaler, direction(metric), candidates, grid)[0]
         return cls(
-            user, metric, w, normalisation, scaler, prior, posterior, candidates,
+            user, task, metric, w, normalisation, scaler, prior, posterior, candidates,
             (float(lo), float(hi)), n_points, tuple(float(s) for s in table),
         )  # fmt: skip
 
@@ -118,6 +120,7 @@ class ScaleModel:
             "format": MODEL_FORMAT,
             "version": MODEL_VERSION,
             "user": self.user,
+            "task": self.task,
             "metric": self.metric,
             "w": self.w,
             "normalisation": None if self.normalisation is None else self.normalisation.to_json(),
@@ -179,6 +182,7 @@ class ScaleModel:
         w = obj["w"]
         return cls(
             user=str(obj["user"]),
+            task=str(obj["task"]),
             metric=metric,
             w=None if w is None else float(w),
             normalisation=None if normalisation is None else WPNormalisation.from_json(normalisation),

@@ -2,9 +2,10 @@
 
 s*(d) is the argmax of the predicted surface φ(s, d)ᵀm* for throughput and weighted performance and
 the argmin for error metrics (ERRATA), over a discrete grid of scales or a continuous interval. On
-an interval the surface is a quadratic in s for fixed d, so the optimum is the clipped vertex or an
-end point: exact, no search. The uncertainty comes from posterior draws of β (fixed seed): the
-probability that each grid scale is best, or quantiles of s* on an interval.
+an interval the surface is a quadratic in the scale feature (s, or log s) for fixed d, so the
+optimum is the clipped vertex or an end point: exact, no search. The uncertainty comes from
+posterior draws of β (fixed seed): the probability that each grid scale is best, or quantiles of
+s* on an interval.
 """
 
 from __future__ import annotations
@@ -122,9 +123,10 @@ def best_scales(
         grid = np.asarray(candidates.scales)
         index = _grid_best_index(beta, scaler, sign, grid, delay_s)
         return grid[index]
-    _, d = scaler.scaled(0.0, delay_s)
-    lo, hi = scaler.scaled(np.asarray(candidates.interval), 0.0)[0]
-    # for fixed d, sign·μ(s) = sign·(c1·s + c2·s²) + const, in scaled coordinates
+    d = scaler.scaled_delay(delay_s)
+    lo, hi = scaler.scaled_scale(np.asarray(candidates.interval))
+    # for fixed d, sign·μ(s) = sign·(c1·s + c2·s²) + const in scaled coordinates (s itself or log(s):
+    # either map is monotone, so the clipped vertex there, unscaled, is the optimum on the interval)
     c1 = sign * (beta[:, 1:2] + beta[:, 4:5] * d)
     c2 = np.broadcast_to(sign * beta[:, 3:4], c1.shape)
     with np.errstate(divide="ignore", invalid="ignore"):

@@ -129,11 +129,20 @@ class DeviceSample:
     grip: float = 0.0
     clutch: bool = False
     clicks: int = 0
+    abort_trial: int | None = None  # the operator aborted this trial (as shown): the leader announces it
 
 
 class LeaderDevice(ABC):
+    """A leader device. By default the runner samples it at ``rate_hz``, sleeping between samples.
+
+    An event-driven device (``event_driven = True``, e.g. a window's pointer) is sampled at the rate
+    its input comes in instead: between samples the runner blocks in ``wait_for_input``, and
+    ``rate_hz`` is only the keep-alive rate, the least it is sampled at while no input comes.
+    """
+
     name: ClassVar[str]
     config_class: ClassVar[type]
+    event_driven: ClassVar[bool] = False
 
     def __init__(self, config: Any) -> None:
         self.config = config
@@ -155,6 +164,15 @@ class LeaderDevice(ABC):
     @abstractmethod
     def sample(self, now_s: float) -> DeviceSample | None:
         """The device's input now, or None once it has nothing more to send."""
+
+    def wait_for_input(self, timeout_s: float) -> bool:
+        """Event-driven devices: block up to ``timeout_s`` for input; True once there is some to sample.
+
+        False after the timeout, or earlier when the device wants the newest feedback (to draw a
+        frame): the runner then calls ``observe`` with it and waits again, until the keep-alive period
+        since the last sample is over.
+        """
+        raise NotImplementedError(f"{self} is not event-driven")
 
     def close(self) -> None:
         return None

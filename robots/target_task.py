@@ -69,6 +69,9 @@ class RowLog:
 class TargetTask(ABC):
     """Trials of ``n_targets`` targets, ``trials`` of them (0 = unlimited), drawn from ``seed``.
 
+    The trials are numbered from ``first_trial`` on (events, view and metrics alike), so that a
+    session split over several follower processes, one task each, numbers its trials continuously.
+
     A subclass draws the targets (``_new_targets``), may add log columns (``extra_columns``, filled
     by the ``extras`` it passes to ``_record``) and metrics computed from them (``_extra_metrics``),
     and sets ``metric_length_per_unit`` when the trials table wants lengths in other units than the
@@ -87,13 +90,17 @@ class TargetTask(ABC):
         seed: int,
         target_radius: float,
         rest_point: tuple[float, float, float],
+        first_trial: int = 0,
     ) -> None:
+        if first_trial < 0:
+            raise ValueError(f"first_trial must be ≥ 0, got {first_trial}")
         self.n_targets = n_targets
         self.trials = trials
+        self.first_trial = first_trial
         self.target_radius = target_radius
         self.rest_point = rest_point  # what the view shows once the task is done
         self._rng = np.random.default_rng(seed)
-        self.trial = -1
+        self.trial = first_trial - 1  # the session's number of the current trial
         self.clicks_total = 0
         self._events: list[TaskOccurrence] = []
         self._start_trial()
@@ -108,7 +115,7 @@ class TargetTask(ABC):
 
     @property
     def done(self) -> bool:
-        return self.trials > 0 and self.trial >= self.trials
+        return self.trials > 0 and self.trial >= self.first_trial + self.trials
 
     def _start_trial(self) -> None:
         self.trial += 1
@@ -195,6 +202,7 @@ class TargetTask(ABC):
                 next_target=None,
                 target_radius=self.target_radius,
                 clicks=self.clicks_total,
+                n_targets=self.n_targets,
                 done=True,
             )
         index = self.clicks_in_trial
@@ -205,6 +213,7 @@ class TargetTask(ABC):
             next_target=_vec3(self.targets[index + 1]) if index + 1 < len(self.targets) else None,
             target_radius=self.target_radius,
             clicks=self.clicks_total,
+            n_targets=self.n_targets,
         )
 
     def take_events(self) -> list[TaskOccurrence]:

@@ -30,10 +30,16 @@ _PARETO_SD = math.sqrt(_PARETO_SHAPE / ((_PARETO_SHAPE - 1.0) ** 2 * (_PARETO_SH
 
 
 class DelayModel(Protocol):
-    """Draws the one-way delay of a message; ``elapsed_s`` is time since the link was created."""
+    """Draws the one-way delay of a message; ``elapsed_s`` is time since the link was created.
+
+    ``nominal_s`` describes the whole link (a trace's time-weighted mean); ``nominal_at_s`` is the
+    configured delay at one time, before jitter (a trace's delay then).
+    """
 
     @property
     def nominal_s(self) -> float: ...
+
+    def nominal_at_s(self, elapsed_s: float) -> float: ...
 
     def draw_s(self, elapsed_s: float, rng: np.random.Generator) -> float: ...
 
@@ -48,6 +54,9 @@ class FixedDelay:
 
     @property
     def nominal_s(self) -> float:
+        return self.delay_s
+
+    def nominal_at_s(self, elapsed_s: float) -> float:
         return self.delay_s
 
     def draw_s(self, elapsed_s: float, rng: np.random.Generator) -> float:
@@ -72,6 +81,9 @@ class JitterDelay:
 
     @property
     def nominal_s(self) -> float:
+        return self.delay_s
+
+    def nominal_at_s(self, elapsed_s: float) -> float:
         return self.delay_s
 
     def draw_s(self, elapsed_s: float, rng: np.random.Generator) -> float:
@@ -143,6 +155,9 @@ class TraceDelay:
     def delay_at(self, elapsed_s: float) -> float:
         index = int(np.searchsorted(self._times, elapsed_s, side="right")) - 1
         return self.delays_s[max(index, 0)]
+
+    def nominal_at_s(self, elapsed_s: float) -> float:
+        return self.delay_at(elapsed_s)
 
     def draw_s(self, elapsed_s: float, rng: np.random.Generator) -> float:
         return self.delay_at(elapsed_s)

@@ -15,7 +15,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Collection
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -40,6 +40,9 @@ class DemoConfig:
     follower: str = "cursor2d"
     log_level: str = "INFO"
     record: Path | None = None  # an MCAP file: a `telescale record` process records the session
+    trace: Path | None = None  # a round-trip delay trace (time_s,delay_s) instead of delay_s
+    model: Path | None = None  # a model file: the gateway runs --policy model instead of the fixed scale
+    model_args: tuple[str, ...] = ()  # the gateway's --model-* options, passed on as given
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.delay_s <= 10.0:
@@ -71,6 +74,37 @@ def loopback_role_args(session: str, endpoint: str) -> list[str]:
 
 def telescale_command(*args: str) -> list[str]:
     return [sys.executable, "-m", "teleop_core", *args]
+
+
+def option_args(options: Sequence[str]) -> list[str]:
+    """``-o KEY=VALUE`` for each of ``options`` (a device's or backend's config fields)."""
+    return [arg for option in options for arg in ("-o", option)]
+
+
+def follower_command(backend: str, options: Sequence[str], common: Sequence[str]) -> list[str]:
+    """``telescale follower`` of ``backend`` with its config ``options`` (``KEY=VALUE``)."""
+    return telescale_command("follower", "--backend", backend, *option_args(options), *common)
+
+
+def gateway_command(
+    common: Sequence[str],
+    *,
+    delay_s: float,
+    scale: float,
+    trace: Path | None = None,
+    model: Path | None = None,
+    model_args: Sequence[str] = (),
+    seed: int | None = None,
+) -> list[str]:
+    """``telescale gateway``: a fixed round-trip delay (or ``trace``) and a fixed scale (or ``model``)."""
+    delay = ["--delay", str(delay_s)] if trace is None else ["--trace", str(trace)]
+    policy = (
+        ["--scale", str(scale)]
+        if model is None
+        else ["--policy", "model", "--model", str(model), *model_args]
+    )
+    seeded = [] if seed is None else ["--seed", str(seed)]
+    return telescale_command("gateway", *delay, *policy, *seeded, *common)
 
 
 class ProcessGroup:
@@ -123,28 +157,49 @@ class ProcessGroup:
         self.close()
 
 
-def _start_recorder(
-    config: DemoConfig, group: ProcessGroup, bus: Bus, common: list[str], stop: threading.Event
+def start_recorder(
+    group: ProcessGroup,
+    bus: Bus,
+    out: Path,
+    meta: Mapping[str, object],
+    common: list[str],
+    stop: threading.Event,
+    *,
+    recorder_id: str = "recorder",
 ) -> bool:
-    """Start `telescale record` and wait until it records (its token follows its subscription)."""
-    meta = {
-        "user": config.user,
-        "trials": config.trials,
-        "delay_s": config.delay_s,
-        "scale": config.scale,
-        "seed": config.seed,
-        "follower": config.follower,
-    }
+    """Start `telescale record` (as ``recorder`` in ``group``) and wait until it records.
+
+    Its liveliness token follows its subscription, so once the token is there nothing sent after is
+    missed. Raises ``KeyboardInterrupt`` when ``stop`` is set; False if it exits or takes over 30 s.
+    A recorder started after another one has stopped takes another ``recorder_id``: the stopped
+    one's token may still be on the bus for a moment.
+    """
     meta_args = [arg for key, value in meta.items() for arg in ("--meta", f"{key}={value}")]
-    group.start("recorder", telescale_command("record", "--out", str(config.record), *meta_args, *common))
+    command = telescale_command("record", "--out", str(out), "--id", recorder_id, *meta_args, *common)
+    group.start("recorder", command)
     deadline_s = time.monotonic() + 30.0
-    while bus.wait_alive({"recorder/recorder"}, timeout_s=0.5, stop=stop):
+    while bus.wait_alive({f"recorder/{recorder_id}"}, timeout_s=0.5, stop=stop):
         if stop.is_set():
             raise KeyboardInterrupt
         if group.dead() or time.monotonic() > deadline_s:
-            log.error("demo: the recorder did not start recording (exit codes %s)", group.dead())
+            log.error("the recorder did not start recording (exit codes %s)", group.dead())
             return False
     return True
+
+
+def _start_recorder(
+    config: DemoConfig, group: ProcessGroup, bus: Bus, common: list[str], stop: threading.Event
+) -> bool:
+    assert config.record is not None
+    meta = {
+        "user": config.user,
+        "trials": config.trials,
+        "delay_s": config.delay_s if config.trace is None else f"trace {config.trace}",
+        "scale": config.scale if config.model is None else f"model {config.model}",
+        "seed": config.seed,
+        "follower": config.follower,
+    }
+    return start_recorder(group, bus, config.record, meta, common, stop)
 
 
 def run_demo(config: DemoConfig, *, out: Path | None = None) -> int:
@@ -192,28 +247,18 @@ def run_demo(config: DemoConfig, *, out: Path | None = None) -> int:
                 return 1
             group.start(
                 "follower",
-                telescale_command(
-                    "follower",
-                    "--backend",
-                    config.follower,
-                    "-o",
-                    f"trials={config.trials}",
-                    "-o",
-                    f"seed={config.seed}",
-                    *common,
-                ),
+                follower_command(config.follower, [f"trials={config.trials}", f"seed={config.seed}"], common),
             )
             group.start(
                 "gateway",
-                telescale_command(
-                    "gateway",
-                    "--delay",
-                    str(config.delay_s),
-                    "--scale",
-                    str(config.scale),
-                    "--seed",
-                    str(config.seed),
-                    *common,
+                gateway_command(
+                    common,
+                    delay_s=config.delay_s,
+                    scale=config.scale,
+                    trace=config.trace,
+                    model=config.model,
+                    model_args=config.model_args,
+                    seed=config.seed,
                 ),
             )
             group.start(

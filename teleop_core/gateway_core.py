@@ -52,6 +52,7 @@ class GatewayCore:
         self.scaler = MotionScaler(
             policy.scale_for(trial=0, rtt_s=None, now_s=now_s), frame_rotation=frame_rotation
         )
+        self._logged_scale = self.scaler.scale
         self._seq = {"command": 0, "status": 0}
         self._follower_known = False
         self._last_sample: LeaderSample | None = None
@@ -134,18 +135,31 @@ class GatewayCore:
         )
 
     # --- policy and status ----------------------------------------------------------------------
+    @property
+    def scale_target(self) -> float | None:
+        """Where a ramping policy is taking the scale (see ``ScalePolicy``), else None."""
+        return getattr(self.policy, "target_scale", None)
+
     def update_scale(self, now_s: float) -> None:
         scale = self.policy.scale_for(trial=self.trial, rtt_s=self.rtt.filtered_s, now_s=now_s)
-        if scale != self.scaler.scale:
+        if scale == self.scaler.scale:
+            return
+        self.scaler.set_scale(scale)
+        target = self.scale_target
+        if target is None or scale == target:  # a ramp is logged once, where it ends
             log.info(
                 "scale %.3f -> %.3f (policy %s, trial %d, rtt %s)",
-                self.scaler.scale,
+                self._logged_scale,
                 scale,
                 self.policy.name,
                 self.trial,
                 "unknown" if self.rtt.filtered_s is None else f"{self.rtt.filtered_s * 1e3:.1f} ms",
             )
-            self.scaler.set_scale(scale)
+            self._logged_scale = scale
+
+    def nominal_rtt_s(self, now_s: float) -> float:
+        """The configured round trip at ``now_s``: each line's nominal delay at its own elapsed time."""
+        return sum(line.model.nominal_at_s(now_s - line.origin_s) for line in (self.forward, self.back))
 
     def status(self, now_s: float) -> GatewayStatus:
         self.update_scale(now_s)
@@ -157,10 +171,11 @@ class GatewayCore:
             t_s=now_s,
             rtt_s=self.rtt.filtered_s,
             rtt_last_s=self.rtt.last_s,
-            nominal_rtt_s=self.forward.model.nominal_s + self.back.model.nominal_s,
+            nominal_rtt_s=self.nominal_rtt_s(now_s),
             forward_delay_s=self.last_forward_delay_s,
             return_delay_s=self.last_return_delay_s,
             scale=self.scaler.scale,
+            scale_target=self.scale_target,
             policy=self.policy.name,
             engaged=self._last_sample is not None and not self._last_sample.clutch,
             following=heard,

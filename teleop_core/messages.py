@@ -87,6 +87,7 @@ class TaskView(Struct, kw_only=True, frozen=True):
     next_target: Vec3 | None
     target_radius: Annotated[float, Meta(gt=0.0, le=MAX_COORD)]
     clicks: Seq  # clicks registered so far, over all trials
+    n_targets: Seq | None = None  # targets per trial (None in recordings made before it was sent)
     done: bool = False
 
 
@@ -118,10 +119,11 @@ class GatewayStatus(Message, kw_only=True):
 
     rtt_s: DurationS | None  # filtered round trip, measured by echo on the gateway's clock
     rtt_last_s: DurationS | None
-    nominal_rtt_s: DurationS  # configured mean forward + return delay
+    nominal_rtt_s: DurationS  # configured forward + return delay now (a trace's current row, before jitter)
     forward_delay_s: DurationS | None  # delay applied to the last released sample
     return_delay_s: DurationS | None
     scale: Scale
+    scale_target: Scale | None = None  # a ramping policy's target, reached or not (None: it never ramps)
     policy: str
     engaged: bool
     following: bool  # a leader and a follower are both heard from
@@ -144,11 +146,13 @@ class CameraImage(Message, kw_only=True):
     data: bytes
 
 
-TaskEventKind = Literal["trial_start", "click", "trial_end", "task_done"]
+# trial_abort: from a leader (the operator pressed Esc), asking the study runner to discard and
+# re-run that trial; every other kind comes from the follower
+TaskEventKind = Literal["trial_start", "click", "trial_end", "task_done", "trial_abort"]
 
 
 class TaskEvent(Message, kw_only=True):
-    """A discrete task event from the follower: trial boundaries, clicks, and the trial's metrics."""
+    """A task event: trial boundaries, clicks and a trial's metrics (the follower), an abort (a leader)."""
 
     kind: TaskEventKind
     trial: Seq

@@ -30,9 +30,11 @@ class TrialCollector:
         self.done = False
         self._status: GatewayStatus | None = None
         self._rtts_s: list[float] = []
+        self._nominal_rtts_s: list[float] = []
 
     def on_status(self, status: GatewayStatus) -> None:
         self._status = status
+        self._nominal_rtts_s.append(status.nominal_rtt_s)
         if status.rtt_s is not None:
             self._rtts_s.append(status.rtt_s)
 
@@ -40,6 +42,7 @@ class TrialCollector:
         """Returns the new row when ``event`` ends a trial."""
         if event.kind == "trial_start":
             self._rtts_s.clear()
+            self._nominal_rtts_s.clear()
         elif event.kind == "task_done":
             self.done = True
         elif event.kind == "trial_end":
@@ -47,13 +50,17 @@ class TrialCollector:
         return None
 
     def add_row(self, trial: int, metrics: Mapping[str, float | None]) -> Row:
-        """The row of ``trial`` from its metrics, with the latency and the mean RTT heard since its start."""
+        """The row of ``trial`` from its metrics, with the mean nominal and measured RTTs heard since its start.
+
+        The latency is the mean of the statuses' nominal round trips (the last status's if none came
+        during the trial): a fixed delay's exactly, a trace's averaged over the trial.
+        """
         # undefined metrics travel as null; a backend may not report every column
         values = {key: math.nan if value is None else value for key, value in metrics.items()}
         row: Row = {
             "user": self.user,
             "trial": trial,
-            "latency_s": self._status.nominal_rtt_s if self._status else math.nan,
+            "latency_s": self._latency_s(),
             "scale": values.pop("scale", math.nan),
         }
         row.update({column: values.pop(column, math.nan) for column in METRIC_COLUMNS})
@@ -62,6 +69,13 @@ class TrialCollector:
         row.update(values)
         self.rows.append(row)
         return row
+
+    def _latency_s(self) -> float:
+        heard = self._nominal_rtts_s or ([self._status.nominal_rtt_s] if self._status else [])
+        if not heard:
+            return math.nan
+        # the cells of a study are keyed by this value: a constant delay must come out as itself
+        return heard[0] if all(v == heard[0] for v in heard) else math.fsum(heard) / len(heard)
 
 
 # the rebuilt log's columns, as the live task's (robots.target_task): time, click, engaged, scale,
@@ -80,9 +94,10 @@ class TrialRebuilder:
     width of twice the states' ``task.target_radius``, and with ``with_force_penalty`` the
     ``force_penalty`` of the states' contact force magnitude. Times are the follower's own stamps
     (``t_s``), on which its states and events share one clock: the recorder's log time would add
-    the bus's jitter. The live task logs at its own rate (per command, or per control cycle) and
-    the recording has the states at the state rate (100 Hz), so the metrics are close to the
-    live ones, not identical. Only states from the follower that sent the trial's trial_start
+    the bus's jitter. The live task logs once per control cycle and the recording has the states
+    at the state rate (100 Hz): where those are the same cycles (the 2D task), the rebuilt log is
+    the live one and so are the metrics; where the task logs faster (the PSM's 1 kHz), they are
+    close, not identical. Only states from the follower that sent the trial's trial_start
     count; feed the follower's ``state`` key, not the leader's ``feedback``, which repeats it.
     """
 

@@ -16,6 +16,7 @@ class Cursor2DConfig:
     target_width_px: float = 40.0
     n_targets: int = 10
     trials: int = 1  # 0 = keep starting new trials
+    first_trial: int = 0  # the session's number of this follower's first trial
     seed: int = 0  # ring orientation and direction of each trial
 
     def __post_init__(self) -> None:
@@ -35,3 +36,5 @@ class Cursor2DConfig:
             raise ValueError(f"n_targets must be even and ≥ 2 (targets come in pairs), got {self.n_targets}")
         if self.trials < 0:
             raise ValueError(f"trials must be ≥ 0 (0 = unlimited), got {self.trials}")
+        if self.first_trial < 0:
+            raise ValueError(f"first_trial must be ≥ 0, got {self.first_trial}")

@@ -25,6 +25,7 @@ class FittsTask(TargetTask):
             seed=config.seed,
             target_radius=config.target_width_px / 2,
             rest_point=(self.center_px[0], self.center_px[1], 0.0),
+            first_trial=config.first_trial,
         )
 
     def _new_targets(self, rng: np.random.Generator) -> np.ndarray:

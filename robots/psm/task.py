@@ -38,6 +38,7 @@ class ReachTaskConfig:
     n_targets: int = 10
     target_radius_m: float = 0.005
     trials: int = 1  # 0 = keep starting new trials
+    first_trial: int = 0  # the session's number of this follower's first trial
     seed: int = 0
     ring_diameter_m: float = 0.06
     min_height_m: float = 0.02
@@ -48,6 +49,8 @@ class ReachTaskConfig:
             raise ValueError(f"n_targets must be even and ≥ 2 (targets come in pairs), got {self.n_targets}")
         if self.trials < 0:
             raise ValueError(f"trials must be ≥ 0 (0 = unlimited), got {self.trials}")
+        if self.first_trial < 0:
+            raise ValueError(f"first_trial must be ≥ 0, got {self.first_trial}")
         if not (math.isfinite(self.target_radius_m) and self.target_radius_m > 0):
             raise ValueError(f"target_radius_m must be a finite length > 0 m, got {self.target_radius_m}")
         if not (math.isfinite(self.ring_diameter_m) and self.ring_diameter_m > 2 * self.target_radius_m):
@@ -84,6 +87,7 @@ class ReachTask(TargetTask):
             seed=config.seed,
             target_radius=config.target_radius_m,
             rest_point=self.center_m,
+            first_trial=config.first_trial,
         )
 
     def record(

@@ -41,7 +41,7 @@ def _config_parent() -> argparse.ArgumentParser:
 
 
 def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParser]]:
-    from teleop_core.cli import analysis, dataset, loop, psm, recording, view
+    from teleop_core.cli import analysis, dataset, loop, psm, recording, simulate, study, view
 
     parser = argparse.ArgumentParser(
         prog="telescale",
@@ -51,7 +51,7 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     registry: dict[str, argparse.ArgumentParser] = {}
     parent = _config_parent()
-    for module in (loop, dataset, analysis, recording, view, psm):
+    for module in (loop, dataset, analysis, recording, view, psm, study, simulate):
         registry.update(module.register(subparsers, parent))
     return parser, registry
 

@@ -1,6 +1,10 @@
-"""Modeling subcommands: fit, predict, optimal, anova, analyze, louo (all read trials tables).
+"""Modeling subcommands: fit, predict, optimal, anova, analyze, louo, prior (all read trials tables).
 
 telescale fit trials.csv --user U --metric wp --w 0.5 --prior informative --out U.model.json
+telescale fit trials.csv --user U --metric wp --scale-feature log --out U.model.json
+telescale fit trials.csv --user U --metric wp --prior-file prior.json --out U.model.json
+telescale prior fit trials.csv --out prior.json --metric wp --w 0.5 --task cursor2d
+telescale prior show prior.json
 telescale predict U.model.json --latency 0.3 --scale 0.4 --json
 telescale optimal U.model.json --latency 0.3
 telescale anova trials.csv --dv throughput
@@ -20,21 +24,45 @@ from typing import Any
 from teleop_core.cli import UserError
 
 FIT_METRICS = ("throughput", "total_error", "wp")
+SCALE_FEATURES = ("linear", "log")  # modeling.bpr.SCALE_FEATURES, without importing numpy at startup
+SCALE_FEATURE_HELP = "the surface is a quadratic in the scale (linear, the paper) or in log(scale)"
 
 
 def register(subparsers: Any, parent: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
     fit = subparsers.add_parser(
         "fit", parents=[parent], help="fit one user's model file from a trials table",
         description="Fit a per-user BPR model and write the model file the gateway loads. The "
-        "informative prior is fitted on every other user in the table.",
+        "informative prior is fitted on every other user in the table, or read from a population "
+        "prior file (--prior-file; 'telescale prior fit' makes one).",
     )  # fmt: skip
     fit.add_argument("trials", type=Path, help="trials table (CSV)")
     fit.add_argument("--user", required=True, help="user to fit")
     fit.add_argument("--metric", required=True, choices=FIT_METRICS)
-    fit.add_argument("--w", type=float, default=0.5, help="weight of error in WP, in [0, 1] (default 0.5)")
+    fit.add_argument(
+        "--w", type=float, help="weight of error in WP, in [0, 1] (default 0.5, or the prior file's)"
+    )
     fit.add_argument("--prior", choices=("informative", "noninformative"), default="informative")
-    fit.add_argument("--scales", help="candidate scales, comma-separated (default: the user's scales)")
+    fit.add_argument(
+        "--prior-file",
+        type=Path,
+        metavar="PRIOR.json",
+        help="population prior file ('telescale prior fit'; 'default' = the one shipped) instead of a "
+        "prior fitted on the table's other users",
+    )
+    fit.add_argument(
+        "--task",
+        help="follower backend the trials were run on; the gateway refuses a model of another "
+        "(default: cursor2d, or the prior file's)",
+    )
+    fit.add_argument(
+        "--scales", help="candidate scales, comma-separated (default: the user's, or the prior file's grid)"
+    )
     fit.add_argument("--interval", help="search s* on the continuous interval LO,HI instead of a grid")
+    fit.add_argument(
+        "--scale-feature",
+        choices=SCALE_FEATURES,
+        help=f"{SCALE_FEATURE_HELP} (default: linear, or the prior file's)",
+    )
     fit.add_argument("--out", type=Path, required=True, help="model file to write (JSON)")
     fit.set_defaults(handler=run_fit)
 
@@ -86,7 +114,46 @@ def register(subparsers: Any, parent: argparse.ArgumentParser) -> dict[str, argp
     louo.add_argument("--w", type=float, default=0.5, help="weight of error in WP (default 0.5)")
     louo.add_argument("--repeats", type=int, default=50, help="random subsets per n (default 50)")
     louo.add_argument("--out", type=Path, help="also write the table to this CSV file")
+    louo.add_argument(
+        "--scale-feature",
+        choices=SCALE_FEATURES,
+        default="linear",
+        help=f"{SCALE_FEATURE_HELP} (default linear)",
+    )
     louo.set_defaults(handler=run_louo)
+
+    prior = subparsers.add_parser(
+        "prior", help="fit or show a population prior file",
+        description="A population prior is the informative prior fitted on every user of a trials "
+        "table, stored with its feature scaling and WP normalisation, so that a new participant can "
+        "be fitted against it ('telescale fit --prior-file', the study runner).",
+    )  # fmt: skip
+    prior_commands = prior.add_subparsers(dest="prior_command", required=True, metavar="ACTION")
+    prior_fit = prior_commands.add_parser(
+        "fit", parents=[parent], help="fit a population prior from a trials table"
+    )
+    prior_fit.add_argument("trials", type=Path, help="trials table (CSV) of the population's users")
+    prior_fit.add_argument("--out", type=Path, required=True, help="prior file to write (JSON)")
+    prior_fit.add_argument("--metric", choices=FIT_METRICS, default="wp", help="metric (default wp)")
+    prior_fit.add_argument("--w", type=float, default=0.5, help="weight of error in WP (default 0.5)")
+    prior_fit.add_argument(
+        "--task", default="cursor2d", help="follower backend the trials were run on (default: cursor2d)"
+    )
+    prior_fit.add_argument("--users", nargs="+", metavar="USER", help="only these users (default: all)")
+    prior_fit.add_argument("--source", help="provenance stored in the file (default: the trials file's name)")
+    prior_fit.add_argument(
+        "--scale-feature",
+        choices=SCALE_FEATURES,
+        default="linear",
+        help=f"{SCALE_FEATURE_HELP}; participants fitted against the prior use it (default linear)",
+    )
+    prior_fit.set_defaults(handler=run_prior_fit)
+    prior_show = prior_commands.add_parser(
+        "show", parents=[parent], help="summary of a population prior file and its s*(d)"
+    )
+    prior_show.add_argument("prior", type=Path, help="prior file ('default' = the one shipped)")
+    prior_show.add_argument("--json", action="store_true", help="print JSON")
+    prior_show.set_defaults(handler=run_prior_show)
     return {
         "fit": fit,
         "predict": predict,
@@ -94,31 +161,124 @@ def register(subparsers: Any, parent: argparse.ArgumentParser) -> dict[str, argp
         "anova": anova,
         "analyze": analyze,
         "louo": louo,
+        "prior": prior,
     }
 
 
 def run_fit(args: argparse.Namespace) -> int:
     from modeling.fitting import FitError, fit_user_model
+    from modeling.population import fit_participant
 
     frame = _read_trials(args.trials)
-    _check_w(args.w)
+    candidates = _candidates(args)
     try:
-        model = fit_user_model(
-            frame,
-            str(args.user),
-            metric=args.metric,
-            w=args.w,
-            prior=args.prior,
-            candidates=_candidates(args),
-        )
+        if args.prior_file is None:
+            w = 0.5 if args.w is None else args.w
+            _check_w(w)
+            model = fit_user_model(
+                frame,
+                str(args.user),
+                metric=args.metric,
+                task=args.task or "cursor2d",
+                w=w,
+                prior=args.prior,
+                candidates=candidates,
+                scale_feature=args.scale_feature or "linear",
+            )
+            prior_note = f"{args.prior} prior"
+        else:
+            population = _load_prior(args.prior_file)
+            _check_prior_fits_request(population, args)
+            model = fit_participant(frame, str(args.user), population, candidates=candidates)
+            prior_note = f"population prior {args.prior_file}"
     except FitError as exc:
         raise UserError(f"{args.trials}: {exc}") from None
     model.save(args.out)
     lo, hi = model.delay_range_s
     print(
-        f"wrote {args.out}: user {model.user}, metric {model.metric}, {args.prior} prior, "
+        f"wrote {args.out}: user {model.user}, task {model.task}, metric {model.metric}, {prior_note}, "
         f"{model.n_points} points, latency {lo:g}–{hi:g} s"
     )
+    return 0
+
+
+def _check_prior_fits_request(population: Any, args: argparse.Namespace) -> None:
+    """The prior's m is in its own task, metric and WP units: refuse a fit that asks for others."""
+    where = f"{args.prior_file} is a prior for"
+    if args.prior != "informative":
+        raise UserError(f"--prior {args.prior} and --prior-file exclude each other; give one")
+    if args.metric != population.metric:
+        raise UserError(f"{where} metric {population.metric!r}, not --metric {args.metric}")
+    if args.task is not None and args.task != population.task:
+        raise UserError(f"{where} task {population.task!r}, not --task {args.task}")
+    if args.w is not None and population.w is not None and args.w != population.w:
+        raise UserError(
+            f"{where} WP with w = {population.w:g}, not --w {args.w:g} (refit the prior with "
+            f"'telescale prior fit --w {args.w:g}')"
+        )
+    feature = population.scaler.scale_feature
+    if args.scale_feature is not None and args.scale_feature != feature:
+        raise UserError(
+            f"{where} the {feature} scale feature, not --scale-feature {args.scale_feature} (refit the "
+            f"prior with 'telescale prior fit --scale-feature {args.scale_feature}')"
+        )
+
+
+def run_prior_fit(args: argparse.Namespace) -> int:
+    from modeling.fitting import FitError
+    from modeling.population import fit_population_prior
+
+    frame = _read_trials(args.trials)
+    _check_w(args.w)
+    if args.users:
+        known = set(frame["user"].astype(str))
+        unknown = [u for u in args.users if u not in known]
+        if unknown:
+            raise UserError(
+                f"{args.trials}: no user(s) {', '.join(unknown)}; the table has {', '.join(sorted(known))}"
+            )
+        frame = frame[frame["user"].astype(str).isin(args.users)]
+    try:
+        prior = fit_population_prior(
+            frame,
+            metric=args.metric,
+            w=args.w,
+            task=args.task,
+            source=args.source or args.trials.name,
+            scale_feature=args.scale_feature,
+        )
+    except FitError as exc:
+        raise UserError(f"{args.trials}: {exc}") from None
+    prior.save(args.out)
+    print(
+        f"wrote {args.out}: {prior.source}, task {prior.task}, metric {prior.metric}, "
+        f"regulariser {prior.regulariser:g}"
+    )
+    return 0
+
+
+def run_prior_show(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    prior = _load_prior(args.prior)
+    s_star = prior.optimal_scales(np.asarray(prior.latencies_s))
+    optimal = [{"latency_s": d, "scale": float(s)} for d, s in zip(prior.latencies_s, s_star, strict=True)]
+    if args.json:
+        summary = {key: prior.to_json()[key] for key in ("source", "task", "metric", "w", "users")}
+        print(json.dumps({**summary, "regulariser": prior.regulariser, "optimal": optimal}))
+        return 0
+    (s_lo, s_hi), (d_lo, d_hi) = prior.scaler.scale_range, prior.scaler.delay_range_s
+    w = f" (w = {prior.w:g})" if prior.w is not None else ""
+    print(f"population prior: {prior.source}")
+    print(f"  task {prior.task}, metric {prior.metric}{w}, regulariser {prior.regulariser:g}")
+    print(f"  users: {', '.join(prior.users)}")
+    print(
+        f"  fitted on scales {s_lo:g}–{s_hi:g} ({prior.scaler.scale_feature} scale feature), "
+        f"latencies {d_lo:g}–{d_hi:g} s"
+    )
+    print(f"  s*(d) of the population mean surface, searched on {_candidates_text(prior.candidates)}:")
+    for row in optimal:
+        print(f"    {row['latency_s']:g} s: {row['scale']:g}")
     return 0
 
 
@@ -127,6 +287,10 @@ def run_predict(args: argparse.Namespace) -> int:
     _check_in_range(model, args.model, args.latency)
     if not math.isfinite(args.scale):
         raise UserError(f"--scale must be a finite number, got {args.scale}")
+    if model.scaler.scale_feature == "log" and not args.scale > 0:
+        raise UserError(
+            f"{args.model}: a model with the log scale feature needs --scale > 0, got {args.scale}"
+        )
     dist = model.predict(args.scale, args.latency)
     loc, scale = float(dist.loc), float(dist.scale)
     lo95, hi95 = (float(v) for v in dist.interval(0.95))
@@ -208,7 +372,14 @@ def run_louo(args: argparse.Namespace) -> int:
     if args.repeats < 1:
         raise UserError(f"--repeats must be ≥ 1, got {args.repeats}")
     try:
-        summary, _ = louo_curve(frame, args.metric, w=args.w, n_repeats=args.repeats, progress=_progress)
+        summary, _ = louo_curve(
+            frame,
+            args.metric,
+            w=args.w,
+            n_repeats=args.repeats,
+            progress=_progress,
+            scale_feature=args.scale_feature,
+        )
     except ValueError as exc:
         raise UserError(f"{args.trials}: {exc}") from None
     text = summary.to_csv(index=False)
@@ -245,6 +416,22 @@ def _read_trials(path: Path) -> Any:
     try:
         return read_trials(path)
     except TrialsTableError as exc:
+        raise UserError(str(exc)) from None
+
+
+def _candidates_text(candidates: Any) -> str:
+    if candidates.scales is not None:
+        return "scales " + ", ".join(f"{s:g}" for s in candidates.scales)
+    lo, hi = candidates.interval
+    return f"the interval {lo:g}–{hi:g}"
+
+
+def _load_prior(path: Path) -> Any:
+    from modeling.population import PopulationPrior, PriorFileError
+
+    try:
+        return PopulationPrior.default() if str(path) == "default" else PopulationPrior.load(path)
+    except PriorFileError as exc:
         raise UserError(str(exc)) from None
 
 

@@ -16,6 +16,7 @@ if TYPE_CHECKING:  # the roles import zenoh and numpy: only when a subcommand ru
     from robots.base import FollowerBackend, LeaderDevice
     from teleop_core.bus import Bus, BusConfig
     from teleop_core.roles.gateway import GatewayConfig
+    from teleop_core.scaling import ScalePolicy
 
 log = logging.getLogger(__name__)
 
@@ -171,12 +172,17 @@ def register(
         help="probability that a message is lost, each direction (default: 0)",
     )
     p.add_argument(
-        "--policy", choices=["fixed", "schedule"], default="fixed", help="scale policy (default: fixed)"
+        "--policy",
+        choices=["fixed", "schedule", "model"],
+        default="fixed",
+        help="scale policy: fixed --scale, a --schedule per trial, or a user's --model following the "
+        "measured RTT (default: fixed)",
     )
     p.add_argument("--scale", type=float, default=1.0, help="motion scale for --policy fixed (default: 1.0)")
     p.add_argument(
         "--schedule", default="", metavar="S1,S2,...", help="one scale per trial for --policy schedule"
     )
+    add_model_policy_arguments(p)
     p.add_argument("--id", dest="gateway_id", default="gateway", help="gateway id (default: gateway)")
     p.add_argument("--leader-id", default="leader", help="leader to relay (default: leader)")
     p.add_argument("--follower-id", default="follower", help="follower to relay to (default: follower)")
@@ -274,9 +280,98 @@ def register(
         metavar="FILE.mcap",
         help="record the session to this MCAP file (telescale record)",
     )
+    p.add_argument(
+        "--trace",
+        type=Path,
+        metavar="CSV",
+        help="round-trip delay trace for the gateway, CSV time_s,delay_s (instead of --delay)",
+    )
+    p.add_argument(
+        "--policy",
+        choices=["fixed", "model"],
+        default="fixed",
+        help="the gateway's scale policy: fixed --scale, or --model following the RTT (default: fixed)",
+    )
+    add_model_policy_arguments(p)
     p.set_defaults(handler=_demo)
     registry["demo"] = p
     return registry
+
+
+def add_model_policy_arguments(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group(
+        "model policy (--policy model)",
+        "The scale follows s*(RTT) of a per-user model file (telescale fit). The target changes only when "
+        "s* differs, the filtered RTT moved more than the band since the last change and both held for the "
+        "dwell time; the scale then ramps to it at the maximum rate, re-anchored at every step so the "
+        "follower never jumps. The gateway refuses a follower whose backend is not the model's task.",
+    )
+    group.add_argument("--model", type=Path, metavar="FILE", help="model file (JSON, from 'telescale fit')")
+    group.add_argument(
+        "--model-metric",
+        default="wp",
+        metavar="METRIC",
+        help="the metric the model must optimise; another is refused (default: wp)",
+    )
+    group.add_argument(
+        "--model-band-ms",
+        type=float,
+        default=50.0,
+        metavar="MS",
+        help="hysteresis: the RTT must move more than this since the last change (default: 50)",
+    )
+    group.add_argument(
+        "--model-dwell-s",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="a change must be called for this long before it is made (default: 1.0)",
+    )
+    group.add_argument(
+        "--model-max-rate",
+        type=float,
+        default=0.5,
+        metavar="PER_S",
+        help="fastest change of the applied scale, scale units per s (default: 0.5)",
+    )
+    group.add_argument(
+        "--model-start-scale",
+        type=float,
+        metavar="S",
+        help="scale before any RTT is measured (default: the model's s* at zero delay)",
+    )
+
+
+def model_policy(args: argparse.Namespace) -> tuple[ScalePolicy, str]:
+    """The ``--policy model`` policy and the follower task its model was fitted on."""
+    from modeling.model_file import ModelFileError, ScaleModel
+    from teleop_core.scaling import ModelScale, check_scale
+
+    if args.model is None:
+        raise UserError("--policy model needs --model FILE, a model file from 'telescale fit'")
+    try:
+        model = ScaleModel.load(args.model)
+    except ModelFileError as exc:
+        raise UserError(f"{exc}; give --model a file written by 'telescale fit'") from None
+    if model.metric != args.model_metric:
+        raise UserError(
+            f"{args.model}: a model of metric {model.metric!r}, but the gateway expects {args.model_metric!r}; "
+            f"fit one with 'telescale fit --metric {args.model_metric}' (or pass --model-metric {model.metric})"
+        )
+    try:
+        check_scale(min(model.table_scale))
+        check_scale(max(model.table_scale))
+        policy = ModelScale(
+            model,
+            band_s=args.model_band_ms / 1e3,
+            dwell_s=args.model_dwell_s,
+            max_rate_per_s=args.model_max_rate,
+            start_scale=args.model_start_scale,
+            label=f"{args.model} (user {model.user}, task {model.task}, metric {model.metric})",
+        )
+    except ValueError as exc:
+        raise UserError(f"--policy model: {exc}") from None
+    return policy, model.task
 
 
 def describe(config: Any, plugin: FollowerBackend | LeaderDevice | None = None) -> dict[str, Any]:
@@ -354,7 +449,14 @@ def gateway_config(args: argparse.Namespace) -> GatewayConfig:
             forward = back = TraceDelay(trace.times_s, tuple(d / 2 for d in trace.delays_s))
         else:
             forward, back = one_way(args.forward_delay), one_way(args.return_delay)
-        if args.policy == "schedule":
+        follower_task = None
+        if args.policy == "model":
+            policy, follower_task = model_policy(args)
+        elif args.model is not None:
+            raise UserError(
+                f"--model {args.model} is used only with --policy model (got --policy {args.policy})"
+            )
+        elif args.policy == "schedule":
             scales = tuple(float(s) for s in args.schedule.split(",") if s.strip())
             policy = ScheduleScale(scales)
         else:
@@ -371,22 +473,26 @@ def gateway_config(args: argparse.Namespace) -> GatewayConfig:
             status_hz=args.status_hz,
             seed=args.seed,
             frame_rotation=matrix_to_quat(parse_rotation(args.frame_rotation)),
+            follower_task=follower_task,
         )
     except ValueError as exc:
         raise UserError(str(exc)) from None
 
 
 def _gateway(args: argparse.Namespace) -> int:
-    from teleop_core.roles.gateway import run_gateway
+    from teleop_core.roles.gateway import FollowerTaskError, run_gateway
 
     config = gateway_config(args)
-    return _run_role(
-        args,
-        "gateway",
-        lambda bus, stop: run_gateway(config, bus, stop),
-        process_id=config.gateway_id,
-        description=describe(config),
-    )
+    try:
+        return _run_role(
+            args,
+            "gateway",
+            lambda bus, stop: run_gateway(config, bus, stop),
+            process_id=config.gateway_id,
+            description=describe(config),
+        )
+    except FollowerTaskError as exc:  # the session is closed by now: the gateway has left the bus
+        raise UserError(str(exc)) from None
 
 
 def _follower(args: argparse.Namespace) -> int:
@@ -450,6 +556,26 @@ def _demo(args: argparse.Namespace) -> int:
         raise UserError(f"unknown follower {args.follower!r}; installed: {followers}")
     if args.record is not None and not args.record.parent.is_dir():
         raise UserError(f"--record {args.record}: folder {args.record.parent} does not exist")
+    if args.trace is not None and not args.trace.is_file():
+        raise UserError(f"--trace {args.trace}: no such file (a CSV time_s,delay_s)")
+    model_args: list[str] = []
+    if args.policy != "model" and args.model is not None:
+        raise UserError(f"--model {args.model} is used only with --policy model")
+    if args.policy == "model":
+        _, task = model_policy(args)  # a bad model is refused here, before any process starts
+        if task != args.follower:
+            raise UserError(
+                f"{args.model}: a model fitted on task {task!r}, but the demo runs --follower {args.follower}; "
+                f"run --follower {task} or fit a model on {args.follower!r} trials"
+            )
+        knobs = {
+            "--model-metric": args.model_metric,
+            "--model-band-ms": args.model_band_ms,
+            "--model-dwell-s": args.model_dwell_s,
+            "--model-max-rate": args.model_max_rate,
+            "--model-start-scale": args.model_start_scale,
+        }
+        model_args = [arg for flag, value in knobs.items() if value is not None for arg in (flag, str(value))]
     try:
         config = DemoConfig(
             delay_s=args.delay,
@@ -461,6 +587,9 @@ def _demo(args: argparse.Namespace) -> int:
             follower=args.follower,
             log_level=args.log_level,
             record=args.record,
+            trace=args.trace,
+            model=args.model,
+            model_args=tuple(model_args),
         )
     except ValueError as exc:
         raise UserError(str(exc)) from None

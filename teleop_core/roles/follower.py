@@ -35,6 +35,7 @@ from teleop_core.messages import CameraImage, FollowerCommand
 log = logging.getLogger(__name__)
 
 MAX_STEP_PERIODS = 10
+EXIT_DRAIN_S = 0.5  # --exit-when-done: how long the last messages get to leave before the session closes
 # The camera thread's nice value: when rendering and the 1 kHz loop want the same core, the loop wins
 # (a 30 Hz software-GL camera on 2 busy cores: the loop's p99 lateness 2.8–3.5 ms at nice 0, ~1 ms at 10).
 CAMERA_NICE = 10
@@ -229,6 +230,11 @@ def run_follower(
             stats.add(now_s - due_s, clock() - now_s)
             if config.exit_when_done and backend.finished:
                 log.info("follower %s: task finished", config.follower_id)
+                with lock:
+                    states.put(core.state(clock()))  # the state after the last click, for recorders
+                # closing the session drops what is still queued to send (measured: the last click,
+                # the trial_end and task_done never reached a recorder), so let it drain first
+                stop.wait(EXIT_DRAIN_S)
                 break
     finally:
         camera_stop.set()

@@ -84,26 +84,25 @@ def test_trials_from_the_recorded_events_equal_the_live_table(
 
 
 # How far the trials recomputed from a recording (``--from recording``, the default) may be from the
-# live task's, and why. The live task logs the instrument per command (2D) or per 1 kHz cycle (3D);
-# the recording has the follower's states at 100 Hz, and the clicks with the instrument's position
-# and the follower's time of the cycle that published them.
-# - From the click positions alone, so exact: target error, effective width/distance/difficulty,
-#   target error rate (and the clutch count, the scale, the latency: equal).
-# - Movement time: a 2D click is stamped with the follower cycle after the command that clicked
-#   (≤ 10 ms late, a movement lasts ~1.5 s), a 3D click with its own 1 kHz cycle: 1 % (measured on
-#   the demos of seeds 1–4: ≤ 0.1 % in 2D, 0 in 3D); throughput and speed follow it (≤ 0.2 %).
-# - Translation efficiency: the path between clicks is chords of 100 Hz samples instead of the live
-#   log's: 1 % (measured ≤ 0.1 %, seeds 1–4).
-# - OSD (∫ max(ṙ, 0) dt, the distance added away from the goal, by numpy's gradient and Simpson's
-#   rule) is a few px or mm, and comes out lower from the 100 Hz
-#   states: measured -59 to -2 % in 2D, -25 to +1.2 % in 3D (seeds 1–4), though in 2D the path
-#   length agrees to 1e-5, so it is not lost back-and-forth motion there; the likely causes, not
-#   yet confirmed, are the live 2D log's irregular grid (commands' arrival times, some released in
-#   bursts, where the gradient spikes) and the click's time (2D: the next cycle's) at the segment
-#   ends. So the recomputed OSD must be positive and at most the live one + 10 %, not close to it;
-#   total error is OSD + target error and follows it.
-# - Force penalty: the time average of the contact force at 100 Hz instead of 1 kHz: 10 % or 0.05 N
-#   (measured -1.8 % for seed 4; 0 in both for seeds 1–3, whose operator never presses the board).
+# live task's, and why. The recording has the follower's states at 100 Hz and the clicks with the
+# instrument's position and the time of the cycle that took them.
+# - 2D: the live task logs once per 100 Hz control cycle, and the follower publishes its state on
+#   those same cycles, so the rebuilt log is the live one and every metric is exact (measured: the
+#   two tables bit-identical on the demos of seeds 1–3). Before the task logged per cycle it logged
+#   per command, whose arrival times (some released in bursts, microseconds apart) made the
+#   gradient and Simpson's rule in the OSD unstable: recomputed OSD was 2–59 % off, and a live one
+#   under a delay trace came out at −1056 px.
+# - 3D, where the live task logs every 1 kHz cycle:
+#   - from the click positions alone, so exact: target error, effective width/distance/difficulty,
+#     target error rate (and the clutch count, the scale, the latency: equal);
+#   - movement time: 1 % (measured 0 on seeds 1–4); throughput and speed follow it;
+#   - translation efficiency: the path between clicks is chords of 100 Hz samples instead of 1 kHz:
+#     1 % (measured ≤ 0.1 %);
+#   - OSD (∫ max(ṙ, 0) dt by numpy's gradient and Simpson's rule) is a few mm, and the 100 Hz
+#     states miss some of the 1 kHz back-and-forth: measured −25 to +1.2 % (seeds 1–4), so it must be
+#     positive and at most the live one + 10 %; total error is OSD + target error and follows it;
+#   - force penalty: the time average of the contact force at 100 Hz instead of 1 kHz: 10 % or 0.05 N
+#     (measured −1.8 % for seed 4; 0 for seeds 1–3, whose operator never presses the board).
 _EXACT = (
     "target_error",
     "effective_width",
@@ -120,7 +119,7 @@ RECOMPUTED_TOLERANCE: dict[str, dict[str, float]] = {
 }
 
 
-def _assert_recomputed_close(recording: Path, live: Path, out: Path) -> None:
+def _assert_recomputed_close(recording: Path, live: Path, out: Path, *, exact: bool) -> None:
     result = subprocess.run(
         telescale_command("trials", str(recording), "--out", str(out)),
         capture_output=True,
@@ -133,7 +132,9 @@ def _assert_recomputed_close(recording: Path, live: Path, out: Path) -> None:
     for live_row, recomputed_row in zip(live_rows, recomputed_rows, strict=True):
         assert list(recomputed_row) == list(live_row)
         for column, value in live_row.items():
-            if column in ("osd", "total_error"):
+            if exact and column != "rtt_measured_s":
+                assert recomputed_row[column] == value, column
+            elif column in ("osd", "total_error"):
                 assert 0 < float(recomputed_row[column]) <= 1.1 * float(value), column
             elif column in RECOMPUTED_TOLERANCE:
                 expected = pytest.approx(float(value), **RECOMPUTED_TOLERANCE[column])
@@ -142,11 +143,11 @@ def _assert_recomputed_close(recording: Path, live: Path, out: Path) -> None:
                 assert recomputed_row[column] == value, column
 
 
-def test_trials_recomputed_from_the_recording_are_close_to_the_live_table(
+def test_2d_trials_recomputed_from_the_recording_equal_the_live_table(
     recorded_demo: tuple[Path, Path, str], tmp_path: Path
 ) -> None:
     recording, live, _ = recorded_demo
-    _assert_recomputed_close(recording, live, tmp_path / "recomputed.csv")
+    _assert_recomputed_close(recording, live, tmp_path / "recomputed.csv", exact=True)
 
 
 def test_3d_trials_recomputed_from_a_recorded_psm_demo_are_close_to_the_live_table(tmp_path: Path) -> None:
@@ -161,7 +162,7 @@ def test_3d_trials_recomputed_from_a_recorded_psm_demo_are_close_to_the_live_tab
     )
     assert result.returncode == 0, result.stderr[-3000:]
     assert "force_penalty" in _rows(live)[0]
-    _assert_recomputed_close(recording, live, tmp_path / "recomputed.csv")
+    _assert_recomputed_close(recording, live, tmp_path / "recomputed.csv", exact=False)
 
 
 def test_a_recorded_operator_replayed_drives_a_fresh_gateway_and_follower(

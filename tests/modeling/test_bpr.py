@@ -1,3 +1,5 @@
+import math
+
 import numpy as np
 import pytest
 import scipy.stats
@@ -122,3 +124,38 @@ def test_student_t_moments_exist_only_for_enough_dof():
 def test_scaler_rejects_a_degenerate_range():
     with pytest.raises(ValueError, match="two distinct values"):
         FeatureScaler.from_data(np.array([0.4, 0.4]), np.array([0.0, 0.5]))
+
+
+LOG_SCALER = FeatureScaler((0.1, 1.0), (0.0, 0.75), "log")
+
+
+def test_log_features_map_log_scale_to_the_unit_interval_and_back():
+    mid = math.sqrt(0.1 * 1.0)  # the geometric mean is the centre in log(s)
+    np.testing.assert_allclose(LOG_SCALER.scaled_scale([0.1, mid, 1.0]), [-1.0, 0.0, 1.0], atol=1e-12)
+    s = np.array([0.1, 0.15, 0.2, 0.4, 0.7, 1.0])
+    np.testing.assert_allclose(LOG_SCALER.unscale_scale(LOG_SCALER.scaled_scale(s)), s, rtol=1e-12)
+    with pytest.raises(ValueError, match="scales > 0"):
+        LOG_SCALER.features(0.0, 0.3)
+    with pytest.raises(ValueError, match="scales > 0"):
+        FeatureScaler.from_data(np.array([0.0, 1.0]), np.array([0.0, 0.5]), "log")
+    with pytest.raises(ValueError, match="scale feature must be one of linear, log"):
+        FeatureScaler((0.1, 1.0), (0.0, 0.75), "sqrt")  # type: ignore[arg-type]
+
+
+def test_log_features_reproduce_a_log_quadratic_surface_the_linear_ones_cannot():
+    s, d = (v.ravel() for v in np.meshgrid([0.1, 0.15, 0.2, 0.4, 0.7, 1.0], [0.0, 0.25, 0.5, 0.75]))
+    y = 1.0 - 0.5 * d - (np.log(s) - np.log(0.8) + 2.0 * d) ** 2  # peak at s = 0.8·e^(−2d)
+    residual = {}
+    for scaler in (SCALER, LOG_SCALER):
+        Phi = scaler.features(s, d)
+        beta = np.linalg.lstsq(Phi, y, rcond=None)[0]
+        residual[scaler.scale_feature] = float(np.abs(Phi @ beta - y).max())
+    assert residual["log"] < 1e-10 and residual["linear"] > 0.1
+
+
+def test_scaler_json_round_trip_and_files_without_the_key_are_linear():
+    assert FeatureScaler.from_json(LOG_SCALER.to_json()) == LOG_SCALER
+    assert LOG_SCALER.to_json()["scale_feature"] == "log"
+    old = {"scale": [0.1, 1.0], "latency_s": [0.0, 0.75]}  # every file written before the option
+    assert SCALER.to_json() == old
+    assert FeatureScaler.from_json(old) == SCALER and SCALER.scale_feature == "linear"

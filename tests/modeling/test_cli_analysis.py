@@ -149,3 +149,77 @@ def test_louo_and_analyze(trials: Path, tmp_path: Path, capsys):
     p_best = pd.read_csv(out_dir / "optimal_scale_probabilities.csv")
     np.testing.assert_allclose(p_best.groupby(["user", "latency_s"])["p_best"].sum(), 1.0)
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".results")]  # staging removed
+
+
+def test_prior_fit_show_and_fit_against_it(trials: Path, tmp_path: Path, capsys):
+    prior_file = tmp_path / "prior.json"
+    argv = ["prior", "fit", str(trials), "--users", "u1", "u2", "u3", "--out", str(prior_file)]
+    code, out, _ = run(argv, capsys)
+    assert code == 0 and out.startswith(f"wrote {prior_file}: trials.csv (3 users), task cursor2d, metric wp")
+    code, out, _ = run(["prior", "show", str(prior_file), "--json"], capsys)
+    summary = json.loads(out)
+    assert code == 0 and summary["users"] == ["u1", "u2", "u3"] and summary["w"] == 0.5
+    assert [row["latency_s"] for row in summary["optimal"]] == [0.0, 0.25, 0.5, 0.75]
+    code, out, _ = run(["prior", "show", "default"], capsys)
+    assert code == 0 and "published MotionScaling 2D data (7 users)" in out and "0.75 s: " in out
+    model_file = tmp_path / "u0.model.json"
+    argv = ["fit", str(trials), "--user", "u0", "--metric", "wp", "--prior-file", str(prior_file)]
+    code, out, _ = run([*argv, "--out", str(model_file)], capsys)
+    assert code == 0 and f"population prior {prior_file}" in out
+    model = json.loads(model_file.read_text())
+    assert model["prior"]["kind"] == "population" and model["prior"]["users"] == ["u1", "u2", "u3"]
+    assert model["task"] == "cursor2d" and model["n_points"] == 24
+
+
+def test_prior_errors_exit_2_with_one_line(trials: Path, tmp_path: Path, capsys):
+    prior_file = tmp_path / "prior.json"
+    code, _, err = run(["prior", "fit", str(trials), "--users", "u1", "--out", str(prior_file)], capsys)
+    assert code == 2 and "at least 2 users, the table has 1 (u1)" in err and not prior_file.exists()
+    prior_fit = ["prior", "fit", str(trials), "--out", str(prior_file), "--users"]
+    code, _, err = run([*prior_fit, "u1", "zed"], capsys)
+    assert code == 2 and "no user(s) zed; the table has u0, u1, u2, u3" in err
+    assert run([*prior_fit, "u1", "u2"], capsys)[0] == 0
+    model_file = tmp_path / "m.json"
+    fit = ["fit", str(trials), "--user", "u0", "--out", str(model_file), "--prior-file", str(prior_file)]
+    for extra, message in (
+        (["--metric", "throughput"], "is a prior for metric 'wp', not --metric throughput"),
+        (["--metric", "wp", "--task", "psm-mujoco"], "is a prior for task 'cursor2d', not --task psm-mujoco"),
+        (["--metric", "wp", "--w", "0.3"], "WP with w = 0.5, not --w 0.3"),
+        (["--metric", "wp", "--prior", "noninformative"], "--prior noninformative and --prior-file exclude"),
+    ):
+        code, _, err = run([*fit, *extra], capsys)
+        assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+    assert not model_file.exists()
+    corrupt = tmp_path / "corrupt.json"
+    corrupt.write_text('{"format": "telescale-population-prior", "version": 1}')
+    code, _, err = run(["prior", "show", str(corrupt)], capsys)
+    assert code == 2 and f"{corrupt}: malformed population prior (missing field" in err
+    code, _, err = run([*fit[:-1], str(tmp_path / "absent.json"), "--metric", "wp"], capsys)
+    assert code == 2 and "absent.json: no such population prior file" in err
+
+
+def test_scale_feature_flags(trials: Path, tmp_path: Path, capsys):
+    from modeling.bpr import SCALE_FEATURES
+
+    assert analysis.SCALE_FEATURES == SCALE_FEATURES  # the CLI's copy, kept so startup needs no numpy
+    fit = ["fit", str(trials), "--user", "u0", "--metric", "wp"]
+    log_model = tmp_path / "u0.log.model.json"
+    assert run([*fit, "--scale-feature", "log", "--out", str(log_model)], capsys)[0] == 0
+    assert json.loads(log_model.read_text())["feature_scaling"]["scale_feature"] == "log"
+    code, out, _ = run(["predict", str(log_model), "--latency", "0.3", "--scale", "0.4", "--json"], capsys)
+    assert code == 0 and json.loads(out)["dof"] > 2
+    code, _, err = run(["predict", str(log_model), "--latency", "0.3", "--scale", "0"], capsys)
+    assert code == 2 and "log scale feature needs --scale > 0, got 0" in err
+    prior_file = tmp_path / "log_prior.json"
+    argv = ["prior", "fit", str(trials), "--users", "u1", "u2", "u3", "--scale-feature", "log"]
+    assert run([*argv, "--out", str(prior_file)], capsys)[0] == 0
+    code, out, _ = run(["prior", "show", str(prior_file)], capsys)
+    assert code == 0 and "(log scale feature)" in out
+    against = [*fit, "--prior-file", str(prior_file), "--out", str(tmp_path / "m.json")]
+    assert run(against, capsys)[0] == 0  # no flag needed: the prior's feature
+    assert json.loads((tmp_path / "m.json").read_text())["feature_scaling"]["scale_feature"] == "log"
+    code, _, err = run([*against, "--scale-feature", "linear"], capsys)
+    assert code == 2 and "the log scale feature, not --scale-feature linear" in err
+    louo = ["louo", str(trials), "--metric", "wp", "--repeats", "2", "--scale-feature", "log"]
+    code, out, _ = run(louo, capsys)
+    assert code == 0 and out.startswith("n_train,metric,mse_informative")

@@ -24,6 +24,7 @@ def test_round_trip_keeps_everything(model: ScaleModel, tmp_path):
     np.testing.assert_allclose(loaded.posterior.m, model.posterior.m)
     np.testing.assert_allclose(loaded.posterior.V, model.posterior.V)
     assert (loaded.metric, loaded.w, loaded.user, loaded.delay_range_s) == ("wp", 0.5, "u0", (0.0, 0.75))
+    assert loaded.task == model.task == "cursor2d"  # the default: the 2D task the published data come from
     assert loaded.normalisation == model.normalisation
     assert loaded.prior["kind"] == "informative"
     assert json.loads(path.read_text())["version"] == MODEL_VERSION
@@ -110,3 +111,32 @@ def test_fit_errors_name_the_user():
     few = frame[(frame["user"] != "u0") | (frame["trial"] % 24 < 5)]
     with pytest.raises(FitError, match=r"user 'u0' .*at least 7 points"):
         fit_user_model(few, "u0", metric="throughput", prior="noninformative")
+
+
+def test_a_version_1_file_has_no_task_and_is_refused_with_the_fix(model: ScaleModel, tmp_path):
+    obj = model.to_json()
+    del obj["task"]
+    path = tmp_path / "old.model.json"
+    path.write_text(json.dumps({**obj, "version": 1}))
+    with pytest.raises(ModelFileError, match=r"version 1.*refit it with 'telescale fit'"):
+        ScaleModel.load(path)
+
+
+def test_the_task_is_kept(tmp_path):
+    model = fit_user_model(synthetic_trials(4), "u1", metric="throughput", task="psm-mujoco")
+    model.save(tmp_path / "u1.model.json")
+    assert ScaleModel.load(tmp_path / "u1.model.json").task == "psm-mujoco"
+
+
+def test_a_log_scale_model_round_trips_and_differs_from_the_linear_one(model: ScaleModel, tmp_path):
+    log_model = fit_user_model(synthetic_trials(4), "u0", metric="wp", w=0.5, scale_feature="log")
+    path = tmp_path / "u0.log.model.json"
+    log_model.save(path)
+    loaded = ScaleModel.load(path)
+    assert loaded.scaler == log_model.scaler and loaded.scaler.scale_feature == "log"
+    assert loaded.table_scale == log_model.table_scale
+    assert float(loaded.predict(0.4, 0.3).loc) == pytest.approx(float(log_model.predict(0.4, 0.3).loc))
+    assert not np.allclose(log_model.posterior.m, model.posterior.m)
+    linear_path = tmp_path / "u0.model.json"
+    model.save(linear_path)  # written as before the option: no key
+    assert "scale_feature" not in json.loads(linear_path.read_text())["feature_scaling"]

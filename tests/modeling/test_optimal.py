@@ -89,3 +89,16 @@ def test_weighted_performance_uses_pooled_z_scores():
         weighted_performance(frame, 1.5, norm)
     with pytest.raises(ValueError, match="at least 2 trials"):
         WPNormalisation.pooled(pd.DataFrame({"throughput": [1.0], "total_error": [2.0]}))
+
+
+def test_interval_optimum_is_right_in_log_scale_coordinates():
+    """A surface peaked at s*(d) = 0.8·e^(−2d), exactly quadratic in log(s): the vertex, unscaled."""
+    log_scaler = FeatureScaler((0.1, 1.0), (0.0, 0.75), "log")
+    s, d = (v.ravel() for v in np.meshgrid(GRID.scales, [0.0, 0.25, 0.5, 0.75]))
+    y = 1.0 - 0.5 * d - (np.log(s) - np.log(0.8) + 2.0 * d) ** 2
+    beta = np.linalg.lstsq(log_scaler.features(s, d), y, rcond=None)[0]
+    delays = np.array([0.0, 0.2, 0.5, 0.75])
+    got = best_scales(beta, log_scaler, 1, Candidates(interval=(0.1, 1.0)), delays)[0]
+    np.testing.assert_allclose(got, 0.8 * np.exp(-2.0 * delays), rtol=1e-9)
+    clipped = best_scales(beta, log_scaler, 1, Candidates(interval=(0.3, 0.6)), delays)[0]
+    np.testing.assert_allclose(clipped, np.clip(0.8 * np.exp(-2.0 * delays), 0.3, 0.6), rtol=1e-9)

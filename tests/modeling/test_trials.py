@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -52,3 +53,12 @@ def test_bad_tables_name_the_file_and_the_reason(tmp_path: Path, text: str, reas
 
 def test_non_finite_values_are_written_as_empty_cells() -> None:
     assert format_rows([_row(0, osd=float("nan"))]).splitlines()[1].split(",")[7] == ""
+
+
+def test_a_written_table_gets_the_usual_file_mode(tmp_path):
+    umask = os.umask(0o022)
+    try:
+        write_trials([], tmp_path / "t.csv")
+    finally:
+        os.umask(umask)
+    assert (tmp_path / "t.csv").stat().st_mode & 0o777 == 0o644  # readable by the lab, as any new file

@@ -80,6 +80,7 @@ class Driver:
         applied = self.backend.apply(
             Setpoint(position=(x, y, 0.0), clicks=self.clicks, engaged=engaged, scale=scale), self.t_s
         )
+        self.backend.step(0.0107, self.t_s)  # one control cycle per setpoint: the task logs there
         if click:
             self.log.append((self.t_s, x, y, True, engaged))
         elif self.log:
@@ -201,6 +202,30 @@ def test_unlimited_trials() -> None:
     assert backend.task.clicks_total == 30
 
 
+def test_first_trial_numbers_the_events_and_the_view_and_trials_still_counts_them() -> None:
+    """A session split over follower processes: this one runs its trials 3 and 4, two of them."""
+    backend = Cursor2D(Cursor2DConfig(trials=2, first_trial=3, seed=8))
+    (start,) = backend.take_events()
+    assert (start.kind, start.trial) == ("trial_start", 3)
+    view = backend.state().task
+    assert view is not None and (view.trial, view.n_targets, view.done) == (3, 10, False)
+    driver = Driver(backend)
+    driver.apply(1280.0, 540.0)
+    _play_trial(driver, backend.task.targets.copy(), np.random.default_rng(4))
+    events = backend.take_events()
+    assert {e.trial for e in events[:-1]} == {3} and events[-1].kind == "trial_start"
+    assert events[-2].kind == "trial_end" and events[-2].metrics["clutches"] == 1.0
+    assert events[-1].trial == 4 and backend.state().task.trial == 4  # type: ignore[union-attr]
+    assert not backend.finished
+    _play_trial(driver, backend.task.targets.copy(), np.random.default_rng(5))
+    events = backend.take_events()
+    assert [(e.kind, e.trial) for e in events[-2:]] == [("trial_end", 4), ("task_done", 4)]
+    assert backend.finished and backend.state().task.done  # type: ignore[union-attr]
+    # the same seed draws the same rings whatever the trials are called
+    same = Cursor2D(Cursor2DConfig(trials=2, seed=8))
+    np.testing.assert_array_equal(same.task.targets, np.array([t[:2] for t in start.targets]))
+
+
 def test_view_shows_the_current_and_next_target() -> None:
     backend = Cursor2D(Cursor2DConfig(trials=1, seed=7))
     targets = backend.task.targets
@@ -253,13 +278,10 @@ def test_z_is_dropped() -> None:
 def test_the_first_click_count_seen_is_only_a_baseline() -> None:
     backend = Cursor2D(Cursor2DConfig())
     backend.take_events()
-    backend.apply(Setpoint(position=(0.0, 0.0, 0.0), clicks=42), 0.0)
-    assert backend.take_events() == []
-    backend.apply(Setpoint(position=(0.0, 0.0, 0.0), clicks=42), 0.01)
-    backend.apply(Setpoint(position=(0.0, 0.0, 0.0), clicks=43), 0.02)
-    assert [e.kind for e in backend.take_events()] == ["click"]
-    backend.apply(Setpoint(position=(0.0, 0.0, 0.0), clicks=40), 0.03)  # a count that goes back: nothing
-    assert backend.take_events() == []
+    for now_s, clicks in ((0.0, 42), (0.01, 42), (0.02, 43), (0.03, 40)):  # 40: a count that goes back
+        backend.apply(Setpoint(position=(0.0, 0.0, 0.0), clicks=clicks), now_s)
+        backend.step(0.01, now_s)
+        assert [e.kind for e in backend.take_events()] == (["click"] if clicks == 43 else []), now_s
 
 
 @pytest.mark.filterwarnings("ignore:divide by zero:RuntimeWarning")  # modeling.metrics, see the report
@@ -330,8 +352,41 @@ def test_engaged_and_scale_are_logged() -> None:
         ({"n_targets": 9}, "n_targets"),
         ({"n_targets": 0}, "n_targets"),
         ({"trials": -1}, "trials"),
+        ({"first_trial": -1}, "first_trial must be ≥ 0"),
     ],
 )
 def test_config_validation(kwargs: dict, match: str) -> None:
     with pytest.raises(ValueError, match=match):
         Cursor2DConfig(**kwargs)
+
+
+def test_the_task_logs_once_per_control_cycle_however_the_commands_arrive() -> None:
+    """Commands bunched within a cycle (a delay line releasing what is due together) change nothing:
+    the task logs the cycle, so the metrics equal those of one command per cycle."""
+    rng = np.random.default_rng(5)
+    single, bunched = Cursor2D(Cursor2DConfig(seed=1)), Cursor2D(Cursor2DConfig(seed=1))
+    targets = single.task.targets.copy()
+    position, clicks, cycle_s = np.array(single.state().position[:2]), 0, 0.0
+    # each movement overshoots its goal by 10 % and comes back, so the OSD is not zero
+    fractions = np.concatenate([np.linspace(0, 1.1, 25)[1:], np.linspace(1.1, 1.0, 6)[1:]])
+    for k in range(10):
+        goal = targets[k] + rng.normal(scale=4.0, size=2)
+        previous = 0.0
+        for f in fractions:
+            cycle_s += 0.01
+            clicks += f == fractions[-1]
+            point = position + f * (goal - position)
+            single.apply(Setpoint(position=(*point, 0.0), clicks=clicks), cycle_s - 0.004)
+            burst = np.linspace(previous, f, 1 + int(rng.integers(1, 5)))[1:]  # ends at this cycle's point
+            for j, g in enumerate(burst):
+                clicked = clicks if j == len(burst) - 1 else clicks - (f == fractions[-1])  # the click last
+                between = position + g * (goal - position)
+                bunched.apply(Setpoint(position=(*between, 0.0), clicks=clicked), cycle_s - 0.005 + j * 1e-6)
+            for backend in (single, bunched):
+                backend.step(0.01, cycle_s)
+            previous = f
+        position = goal
+    (one,), (other,) = (
+        [e.metrics for e in b.take_events() if e.kind == "trial_end"] for b in (single, bunched)
+    )
+    assert one == other and one["osd"] > 0.0

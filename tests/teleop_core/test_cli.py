@@ -168,6 +168,6 @@ def test_toml_values_are_checked_against_the_choices(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     config = tmp_path / "c.toml"
-    config.write_text('[gateway]\npolicy = "model"\n')
+    config.write_text('[gateway]\npolicy = "adaptive"\n')
     assert main(["gateway", "--config", str(config)]) == 2
-    assert "policy = 'model' is not one of ['fixed', 'schedule']" in capsys.readouterr().err
+    assert "policy = 'adaptive' is not one of ['fixed', 'model', 'schedule']" in capsys.readouterr().err

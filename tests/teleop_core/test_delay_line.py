@@ -136,6 +136,11 @@ def test_zero_jitter_is_the_fixed_delay() -> None:
         assert set(draws.tolist()) == {0.3}
 
 
+def test_fixed_and_jitter_nominal_delay_is_the_set_delay_at_any_time() -> None:
+    for model in (FixedDelay(0.3), JitterDelay(0.3, 0.1, "pareto")):
+        assert [model.nominal_at_s(t) for t in (0.0, 7.5, 1e6)] == [0.3, 0.3, 0.3] == [model.nominal_s] * 3
+
+
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
@@ -224,6 +229,7 @@ def test_trace_holds_each_delay_until_the_next_time() -> None:
     assert trace.delay_at(1e6) == 0.2
     assert trace.delay_at(-5.0) == 0.1  # before the trace starts: its first delay
     assert trace.nominal_s == pytest.approx(0.2)
+    assert [trace.nominal_at_s(t) for t in (0.0, 1.5, 1e6)] == [0.1, 0.3, 0.2]  # the row, not the mean
 
 
 def test_trace_time_is_measured_from_the_line_origin() -> None:

@@ -198,6 +198,8 @@ def test_events_are_stamped_with_sender_and_sequence() -> None:
     assert core.take_events(1.0) == []
     core.on_command(_command(2, 1.0, clicks=5), 1.05)
     core.on_command(_command(3, 2.0, clicks=7), 1.06)
+    assert core.take_events(1.06) == []  # clicks take effect in the next control cycle
+    core.tick(0.01, 1.07)
     events = _built(core, 1.3)
     assert [(e.kind, e.seq, e.t_s, e.sender) for e in events] == [("click", k, 1.3, "fol") for k in (2, 3, 4)]
     assert events[0].position == (CENTRE[0] + 1.0, CENTRE[1], 0.0)
@@ -222,7 +224,9 @@ def _counting_core_after_a_trial() -> tuple[FollowerCore, _CountingTask]:
     core.on_command(_command(1, 0.0), 0.01)  # the click baseline
     for k in range(10):
         core.on_command(_command(2 * k + 2, 30.0 * k + 10.0, 5.0, clicks=k), 0.05 + 0.1 * k)
+        core.tick(0.01, 0.06 + 0.1 * k)
         core.on_command(_command(2 * k + 3, 30.0 * k + 20.0, clicks=k + 1), 0.1 + 0.1 * k)
+        core.tick(0.01, 0.11 + 0.1 * k)
     return core, task
 
 
@@ -235,7 +239,9 @@ def test_a_trial_end_is_numbered_in_order_and_its_metrics_computed_only_when_bui
     assert task.computed == 0
     # the next trial goes on before they are built: the finished trial's metrics are its own
     core.on_command(_command(30, 500.0, clicks=11), 1.3)
+    core.tick(0.01, 1.31)
     core.on_command(_command(31, 900.0, -300.0), 1.4)
+    core.tick(0.01, 1.41)
     events = [p.build() for p in pending]  # after the lock
     assert task.computed == 1
     end = events[11]

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import heapq
+import itertools
 import math
 
 import msgspec
 import numpy as np
 import pytest
 
+from modeling.fitting import fit_user_model
 from teleop_core.delay_line import DelayLine, FixedDelay, JitterDelay, TraceDelay
 from teleop_core.gateway_core import Feedback, GatewayCore
 from teleop_core.messages import (
@@ -21,7 +23,8 @@ from teleop_core.messages import (
     encode,
 )
 from teleop_core.rotations import parse_rotation, quat_to_matrix
-from teleop_core.scaling import FixedScale, ScalePolicy, ScheduleScale
+from teleop_core.scaling import FixedScale, ModelScale, ScalePolicy, ScheduleScale
+from tests.modeling.modeling_synthetic import synthetic_trials
 
 FORWARD_S = 0.125
 BACK_S = 0.0625
@@ -312,15 +315,20 @@ def test_status_engaged_follows_the_last_released_sample() -> None:
     assert not core.status(3.0).engaged
 
 
-def test_nominal_rtt_uses_each_models_nominal_delay() -> None:
+def test_nominal_rtt_is_each_models_delay_now_from_its_lines_origin() -> None:
+    start_s = 100.0
     core = GatewayCore(
         sender="gw",
-        forward=DelayLine(JitterDelay(0.2, 0.05, "pareto")),
-        back=DelayLine(TraceDelay((0.0, 1.0), (0.1, 0.3))),
+        forward=DelayLine(JitterDelay(0.2, 0.05, "pareto"), origin_s=start_s),
+        back=DelayLine(TraceDelay((0.0, 1.0), (0.1, 0.3)), origin_s=start_s),
         policy=FixedScale(1.0),
-        now_s=0.0,
+        now_s=start_s,
     )
-    assert core.status(0.0).nominal_rtt_s == pytest.approx(0.2 + 0.2)
+    # jitter's mean, plus the trace's row at the time since the line's origin (not its whole-trace mean)
+    assert core.status(start_s).nominal_rtt_s == 0.2 + 0.1
+    assert core.status(start_s + 0.999).nominal_rtt_s == 0.2 + 0.1
+    assert core.status(start_s + 1.0).nominal_rtt_s == 0.2 + 0.3
+    assert core.status(start_s + 50.0).nominal_rtt_s == 0.2 + 0.3
 
 
 def test_policy_sees_the_filtered_rtt_on_status() -> None:
@@ -404,3 +412,37 @@ def test_a_leader_without_orientation_commands_none() -> None:
     _greet(core)
     core.on_sample(_sample(1, 10.0), now_s=0.0)
     assert core.release(1.0)[0][0].orientation is None
+
+
+def test_model_policy_follows_a_delay_step_and_the_follower_never_jumps() -> None:
+    model = fit_user_model(synthetic_trials(1), "u0", metric="wp", prior="noninformative")
+    policy = ModelScale(model, band_s=0.05, dwell_s=0.5, max_rate_per_s=0.5)
+    one_way = TraceDelay((0.0, 5.0), (0.05, 0.35))  # round trip 100 ms, then 700 ms from t = 5 s
+    core = GatewayCore(
+        sender="gw", forward=DelayLine(one_way), back=DelayLine(one_way), policy=policy, now_s=0.0
+    )
+    _greet(core)
+    sent: list[tuple[float, FollowerCommand]] = []  # (leader x, command)
+    statuses: list[GatewayStatus] = []
+    seq = 0
+    for step in range(1500):  # 15 s at 100 Hz; the leader moves +1 px per sample, always engaged
+        now_s = step / 100
+        core.on_sample(_sample(step, float(step)), now_s)
+        commands, _ = core.release(now_s)
+        for command in commands:
+            seq += 1
+            sent.append((command.position[0], command))
+            state = _state(seq, command.position, command)  # the follower echoes each command at once
+            core.on_state(state, encode(state), now_s)
+        if step % 10 == 0:
+            statuses.append(core.status(now_s))
+    scales = [command.scale for _, command in sent]
+    assert scales[0] == 0.7 and scales[-1] == 0.1 and len(set(scales)) > 5  # ramped, in many steps
+    for (x0, _), (x1, c1) in itertools.pairwise(sent):
+        # each command moves by its own scale times the leader's step: no jump at any scale change
+        assert x1 - x0 == pytest.approx(c1.scale * 1.0, abs=1e-9)
+    assert statuses[0].scale_target == 0.7 and statuses[-1].scale_target == 0.1
+    ramping = [s for s in statuses if s.scale != s.scale_target]
+    assert ramping and all(s.scale_target == 0.1 for s in ramping)
+    assert all(s.policy == "model" for s in statuses)
+    assert _core().status(0.0).scale_target is None  # a fixed scale has no target to report

@@ -67,6 +67,7 @@ EXAMPLES: dict[type[Message], Message] = {
             next_target=(30.0, 40.0, 0.0),
             target_radius=20.0,
             clicks=13,
+            n_targets=10,
         ),
         joint_positions=(0.1, -0.2, 0.12, 0.0, 0.3, -0.3),
         contact_force_n=(0.0, 0.0, 1.5),
@@ -136,6 +137,14 @@ def test_minimal_leader_sample_defaults() -> None:
     assert sample.orientation is None and sample.grip == 0.0
     assert sample.clutch is False and sample.clicks == 0
     assert sample.position == (0.0, 0.0, 0.0)
+
+
+def test_a_task_view_without_n_targets_still_decodes() -> None:
+    """Recordings made before the follower sent the number of targets per trial."""
+    document = json.loads(encode(EXAMPLES[FollowerState]))
+    del document["task"]["n_targets"]
+    state = decode(json.dumps(document).encode(), FollowerState)
+    assert state.task is not None and state.task.n_targets is None and state.task.clicks == 13
 
 
 def test_messages_are_frozen() -> None:

@@ -356,3 +356,26 @@ def test_router_with_clients_started_before_it(roles, open_probe, session_name, 
     assert "zenoh router session" in roles.log("router")
     for role in ("follower", "gateway", "leader"):
         assert "zenoh client session" in roles.log(role), f"{role} did not run as a client"
+
+
+# --- 5. a follower that exits when its task is done ------------------------------------------------
+
+
+def test_a_follower_exiting_when_done_lets_its_last_events_reach_the_bus(roles, open_probe, session_name):
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    probe = open_probe(session=session_name, listen=(endpoint,))
+    events = probe.watch(keys.task_events(session_name), TaskEvent)
+    bus_args = loopback_role_args(session_name, endpoint)
+    follower = roles.start(
+        "follower",
+        telescale_command(
+            "follower", "--backend", "cursor2d", "-o", "trials=1", "-o", "n_targets=2", "--exit-when-done",
+            *bus_args,
+        ),
+    )  # fmt: skip
+    roles.start("gateway", telescale_command("gateway", "--scale", "1.0", *bus_args))
+    roles.start("leader", telescale_command("leader", "--device", "sim-operator", "--seed", "1", *bus_args))
+    assert follower.wait(90) == 0
+    kinds = [event.kind for _, event in events.items]
+    # the process is gone: everything it published last must have left before its session closed
+    assert kinds.count("click") == 2 and kinds[-2:] == ["trial_end", "task_done"], kinds

@@ -1,14 +1,19 @@
-"""Motion scaling with clutch, and the fixed and schedule scale policies."""
+"""Motion scaling with clutch, and the fixed, schedule and model scale policies."""
 
 from __future__ import annotations
 
+import itertools
+import logging
 import math
 
 import numpy as np
 import pytest
 
+from modeling.fitting import fit_user_model
+from modeling.model_file import ScaleModel
 from teleop_core.rotations import matrix_to_quat, parse_rotation, quat_to_matrix
-from teleop_core.scaling import FixedScale, MotionScaler, ScheduleScale, check_scale
+from teleop_core.scaling import FixedScale, ModelScale, MotionScaler, ScheduleScale, check_scale
+from tests.modeling.modeling_synthetic import synthetic_trials
 
 
 def _xy(cmd: np.ndarray) -> tuple[float, float, float]:
@@ -249,3 +254,129 @@ def test_no_leader_orientation_means_no_commanded_orientation() -> None:
 def test_frame_rotation_must_be_a_rotation(matrix: np.ndarray) -> None:
     with pytest.raises(ValueError, match="frame_rotation"):
         MotionScaler(1.0, frame_rotation=matrix)
+
+
+# ---- the model policy ------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def scale_model() -> ScaleModel:
+    """A real per-user model: s* 0.7 at short delays falling to 0.1 at long ones."""
+    return fit_user_model(synthetic_trials(1), "u0", metric="wp", prior="noninformative")
+
+
+def _boundary_s(model: ScaleModel, low: float, high: float) -> float:
+    """The first delay in [low, high] where s* changes (a grid search at 1 ms)."""
+    delays = np.arange(low, high, 0.001)
+    scales = [model.optimal_scale(d).scale for d in delays]
+    change = next(i for i in range(1, len(scales)) if scales[i] != scales[i - 1])
+    return float(delays[change])
+
+
+def _ticks(policy: ModelScale, rtts_s: list[float | None], *, start_s: float = 0.0, period_s: float = 0.1):
+    """Ask the policy at status ticks; (time, scale, target) per tick."""
+    out = []
+    for i, rtt_s in enumerate(rtts_s):
+        now_s = start_s + i * period_s
+        out.append((now_s, policy.scale_for(trial=0, rtt_s=rtt_s, now_s=now_s), policy.target_scale))
+    return out
+
+
+def test_model_policy_starts_at_the_lowest_delays_optimum_or_the_given_scale(scale_model) -> None:
+    policy = ModelScale(scale_model)
+    assert policy.name == "model"
+    assert policy.scale_for(trial=0, rtt_s=None, now_s=0.0) == scale_model.optimal_scale(0.0).scale == 0.7
+    assert policy.target_scale == 0.7
+    # no RTT yet: it stays there however long it waits
+    assert {s for _, s, _ in _ticks(policy, [None] * 50)} == {0.7}
+    started = ModelScale(scale_model, start_scale=0.2)
+    assert started.scale_for(trial=0, rtt_s=None, now_s=0.0) == 0.2
+
+
+def test_model_policy_takes_the_first_rtt_at_once_and_ramps_at_the_rate_bound(scale_model) -> None:
+    policy = ModelScale(scale_model, max_rate_per_s=0.5)
+    policy.scale_for(trial=0, rtt_s=None, now_s=0.0)
+    ticks = _ticks(policy, [0.7] * 30, start_s=0.1)
+    assert ticks[0][2] == scale_model.optimal_scale(0.7).scale == 0.1  # the target moves at once
+    scales = [0.7] + [s for _, s, _ in ticks]
+    assert np.diff(scales) == pytest.approx([-0.05] * 12 + [0.0] * 18)  # 0.5/s over 0.1 s ticks, then there
+    assert scales[-1] == 0.1
+
+
+def test_an_rtt_oscillating_inside_the_band_never_changes_the_target(scale_model) -> None:
+    boundary_s = _boundary_s(scale_model, 0.05, 0.3)  # where s* falls from 0.7 to 0.4
+    rng = np.random.default_rng(3)
+    wobble = boundary_s + 0.02 * np.sin(np.arange(600) * 0.7) + rng.uniform(-0.005, 0.005, 600)
+    rtts = [boundary_s - 0.02, *wobble.tolist()]  # a minute of status ticks across the boundary
+    calm = ModelScale(scale_model, band_s=0.05, dwell_s=0.0)
+    assert {target for *_, target in _ticks(calm, rtts)} == {0.7}
+    assert calm.target_changes == 0
+    # the same RTTs without hysteresis chatter between the two scales: the band is what holds them
+    chattering = ModelScale(scale_model, band_s=0.0, dwell_s=0.0)
+    _ticks(chattering, rtts)
+    assert chattering.target_changes > 50
+
+
+def test_a_delay_spike_shorter_than_the_dwell_time_changes_nothing(scale_model) -> None:
+    policy = ModelScale(scale_model, band_s=0.05, dwell_s=1.0)
+    spike = [0.1] * 10 + [0.7] * 9 + [0.1] * 30  # 0.9 s at 700 ms
+    assert {target for *_, target in _ticks(policy, spike)} == {0.7}
+    step = [0.1] * 10 + [0.7] * 30
+    ticks = _ticks(policy, step, start_s=10.0)
+    changed = next(i for i, (*_, target) in enumerate(ticks) if target != 0.7)
+    assert ticks[changed][2] == 0.1
+    assert ticks[changed][0] - ticks[10][0] == pytest.approx(1.0)  # after exactly the dwell time
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_scale_never_changes_faster_than_the_bound(scale_model, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    rate_per_s = 0.3
+    policy = ModelScale(scale_model, band_s=0.02, dwell_s=0.2, max_rate_per_s=rate_per_s)
+    now_s, last = 0.0, policy.scale_for(trial=0, rtt_s=None, now_s=0.0)
+    rtt_s = 0.1
+    for _ in range(2000):
+        step_s = float(rng.choice([0.0, 0.001, 0.1, 0.1, 0.1, 0.35]))  # ticks, trial starts, a stall
+        now_s += step_s
+        if rng.random() < 0.02:
+            rtt_s = float(rng.uniform(0.0, 0.9))  # delay steps, some beyond the trained range
+        scale = policy.scale_for(trial=0, rtt_s=rtt_s + float(rng.normal(0, 0.01)), now_s=now_s)
+        assert abs(scale - last) <= rate_per_s * step_s + 1e-12
+        check_scale(scale)
+        last = scale
+    assert policy.target_changes > 5
+
+
+def test_a_delay_outside_the_trained_range_uses_the_end_value_logged_once(scale_model, caplog) -> None:
+    policy = ModelScale(scale_model)
+    with caplog.at_level(logging.INFO, logger="teleop_core.scaling"):
+        _ticks(policy, [1.5] * 5 + [0.3] * 30 + [2.0] * 30)
+    assert policy.target_scale == scale_model.optimal_scale(0.75).scale == 0.1
+    outside = [r for r in caplog.records if "outside the delays the model was trained on" in r.message]
+    assert len(outside) == 1 and "1500 ms" in outside[0].message
+
+
+def test_every_change_of_target_is_logged_with_old_new_rtt_and_reason(scale_model, caplog) -> None:
+    policy = ModelScale(scale_model, dwell_s=0.5)
+    rtts = [0.1] * 20 + [0.3] * 20 + [0.7] * 20 + [0.1] * 20
+    with caplog.at_level(logging.INFO, logger="teleop_core.scaling"):
+        targets = [target for *_, target in _ticks(policy, rtts)]
+    changes = [(a, b) for a, b in itertools.pairwise([0.7, *targets]) if a != b]
+    lines = [r.message for r in caplog.records if "target scale" in r.message]
+    assert len(lines) == len(changes) == policy.target_changes == 3
+    for (old, new), line in zip(changes, lines, strict=True):
+        assert f"target scale {old:.3f} -> {new:.3f} at RTT" in line and "band" in line
+
+
+@pytest.mark.parametrize(
+    ("options", "match"),
+    [
+        ({"band_s": -0.01}, "band_s"),
+        ({"dwell_s": math.nan}, "dwell_s"),
+        ({"max_rate_per_s": 0.0}, "max_rate_per_s"),
+        ({"start_scale": 0.0}, "scale"),
+    ],
+)
+def test_model_policy_validation(scale_model, options: dict, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        ModelScale(scale_model, **options)

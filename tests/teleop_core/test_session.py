@@ -20,9 +20,9 @@ from teleop_core.messages import FollowerState, GatewayStatus, Message, TaskEven
 from teleop_core.session import TrialCollector, TrialRebuilder
 
 
-def _status(rtt_s: float | None) -> GatewayStatus:
+def _status(rtt_s: float | None, nominal_rtt_s: float = 0.25) -> GatewayStatus:
     return GatewayStatus(
-        sender="gw", seq=1, t_s=1.0, rtt_s=rtt_s, rtt_last_s=rtt_s, nominal_rtt_s=0.25,
+        sender="gw", seq=1, t_s=1.0, rtt_s=rtt_s, rtt_last_s=rtt_s, nominal_rtt_s=nominal_rtt_s,
         forward_delay_s=0.125, return_delay_s=0.125, scale=0.4, policy="fixed", engaged=True,
         following=True, forwarded=1, returned=1, dropped_forward=0, dropped_return=0, rejected={},
     )  # fmt: skip
@@ -45,6 +45,27 @@ def test_a_trial_end_becomes_a_row_with_the_nominal_latency_and_the_mean_measure
     assert row is not None and list(row)[: len(TRIAL_COLUMNS)] == list(TRIAL_COLUMNS)
     assert (row["user"], row["latency_s"], row["scale"], row["clutches"]) == ("sim3", 0.25, 0.4, 1)
     assert row["rtt_measured_s"] == 0.26 and row["effective_width"] == 30.0
+
+
+def _start(trial: int) -> TaskEvent:
+    return TaskEvent(sender="fol", seq=1, t_s=0.0, kind="trial_start", trial=trial)
+
+
+def test_the_latency_is_the_mean_nominal_rtt_heard_during_the_trial() -> None:
+    collector = TrialCollector("u")
+    collector.on_status(_status(None, 0.9))  # before the trial: not counted
+    collector.on_event(_start(0))
+    for _ in range(3):  # even a correctly rounded mean of three 0.1 is 0.10000000000000002
+        collector.on_status(_status(None, 0.1))
+    assert collector.add_row(0, {})["latency_s"] == 0.1  # the cell's delay, exactly
+    # a trace stepping from 0.2 to 0.6 s round trip a quarter into the trial: its time-average
+    collector.on_event(_start(1))
+    for nominal_s in [0.2] * 10 + [0.6] * 30:
+        collector.on_status(_status(None, nominal_s))
+    assert collector.add_row(1, {})["latency_s"] == pytest.approx(0.5)
+    # no status during a trial: the last one heard
+    collector.on_event(_start(2))
+    assert collector.add_row(2, {})["latency_s"] == 0.6
 
 
 def test_undefined_or_missing_metrics_become_nan_not_an_error() -> None:
@@ -141,8 +162,7 @@ def _same(recomputed: dict[str, float | int | str], live: dict[str, float | int 
 
 
 def test_rebuilt_2d_trials_equal_the_live_metrics_when_the_states_come_at_the_tasks_log_rate() -> None:
-    # the live task logs once per command; states at that same rate hold the same log, so the
-    # recomputed row must be the live one (with a recording's 100 Hz states it is only close)
+    # states at the rate the task logs hold the same log, so the recomputed row must be the live one
     messages, live = _run_task(FittsTask(Cursor2DConfig(trials=2, seed=5)), period_s=0.01, trials=2)
     rebuilder = _rebuild(messages, dims=2)
     assert len(rebuilder.rows) == 2 and not rebuilder.incomplete

@@ -278,6 +278,21 @@ def test_unlimited_trials() -> None:
     assert task.clicks_total == 30
 
 
+def test_first_trial_numbers_the_events_and_the_view_and_trials_still_counts_them() -> None:
+    task = ReachTask(ReachTaskConfig(trials=2, first_trial=5, seed=5), SCENE)
+    assert [(e.kind, e.trial) for e in task.take_events()] == [("trial_start", 5)]
+    assert (task.view().trial, task.view().n_targets) == (5, 10)
+    operator = Operator(task, np.random.default_rng(2))
+    for trial, then in ((5, ("trial_start", 6)), (6, ("task_done", 6))):
+        operator.play_trial()
+        *clicks, end, after = task.take_events()
+        assert {(e.kind, e.trial) for e in clicks} == {("click", trial)} and len(clicks) == 10
+        assert (end.kind, end.trial) == ("trial_end", trial) and "force_penalty" in end.metrics
+        assert (after.kind, after.trial) == then
+        assert task.done == (trial == 6) and task.view().done == task.done
+        assert task.done or task.view().trial == 6
+
+
 def test_view_shows_the_current_and_next_target_in_m() -> None:
     task = ReachTask(ReachTaskConfig(trials=1, seed=7), SCENE)
     targets_m = task.targets.copy()
@@ -304,6 +319,7 @@ def test_view_shows_the_current_and_next_target_in_m() -> None:
         ({"n_targets": 9}, "n_targets must be even and ≥ 2"),
         ({"n_targets": 0}, "n_targets must be even and ≥ 2"),
         ({"trials": -1}, "trials must be ≥ 0 (0 = unlimited), got -1"),
+        ({"first_trial": -1}, "first_trial must be ≥ 0, got -1"),
         ({"target_radius_m": 0.0}, "target_radius_m must be a finite length > 0 m, got 0.0"),
         ({"target_radius_m": math.nan}, "target_radius_m must be a finite length > 0 m, got nan"),
         ({"ring_diameter_m": 0.01}, "ring_diameter_m must exceed 2·target_radius_m = 0.01 m"),
