@@ -6,11 +6,15 @@ so a failure leaves the output folder as it was.
 
 from __future__ import annotations
 
+import contextlib
+import functools
+import multiprocessing
 import os
 import shutil
 import tempfile
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -50,9 +54,20 @@ def analyze(
     *,
     w: float = 0.5,
     n_repeats: int = 50,
+    jobs: int | None = None,
     progress: Callable[[Iterable[str]], Iterable[str]] = iter,
 ) -> list[Path]:
-    """Write all tables and figures into out_dir; returns the files written."""
+    """Write all tables and figures into out_dir; returns the files written.
+
+    The independent steps (statistics, optimal scales, each leave-one-user-out curve, each user's
+    heatmaps) run in ``jobs`` worker processes (default: the CPU count; 1: in this process, in
+    order), then the summary figures from their results. ``progress`` wraps the names of the steps
+    as they finish, e.g. in a progress bar; it is called once the workers have started, so a bar's
+    thread is never forked into them.
+    """
+    jobs = (os.cpu_count() or 1) if jobs is None else jobs
+    if jobs < 1:
+        raise ValueError(f"jobs must be ≥ 1, got {jobs}")
     users = sorted(frame["user"].astype(str).unique())
     if len(users) < 3:
         raise AnalysisError(f"the analysis needs at least 3 users (paired tests, priors), got {len(users)}")
@@ -62,28 +77,26 @@ def analyze(
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
     try:
-        steps = ["statistics", "optimal scales", *[f"louo {m}" for m in STUDY_METRICS], "figures"]
-        tests: dict[str, pd.DataFrame] = {}
-        curves: dict[str, pd.DataFrame] = {}
-        optimal = probabilities = pd.DataFrame()
-        for step in progress(steps):
-            if step == "statistics":
-                tests = _statistics(frame, staging)
-            elif step == "optimal scales":
-                optimal, probabilities = _optimal_scales(frame, w)
-                optimal.to_csv(staging / "optimal_scales.csv", index=False)
-                probabilities.to_csv(staging / "optimal_scale_probabilities.csv", index=False)
-            elif step.startswith("louo"):
-                metric = step.split()[1]
-                curves[metric], per_user = louo_curve(frame, metric, w=w, n_repeats=n_repeats)
-                curves[metric].to_csv(staging / f"louo_{metric}.csv", index=False)
-                per_user.to_csv(staging / f"louo_{metric}_per_user.csv", index=False)
+        steps = [
+            "statistics",
+            "optimal scales",
+            *[f"louo {m}" for m in STUDY_METRICS],
+            *[f"{_HEATMAP} {u}" for u in users],
+        ]
+        run = functools.partial(_run_step, frame=frame, staging=staging, w=w, n_repeats=n_repeats)
+        results: dict[str, Any] = {}
+        with contextlib.ExitStack() as stack:
+            if jobs == 1:
+                outcomes: Iterable[tuple[int, object]] = map(run, enumerate(steps))
             else:
-                for user in users:
-                    figures.user_heatmaps(frame, user, staging / f"heatmap_{user}.png")
-                figures.optimal_vs_latency(optimal, probabilities, staging / "optimal_scale_vs_latency.png")
-                figures.ttest_grid(tests, staging / "ttests.png")
-                figures.mse_curve(curves, staging / "louo_mse.png")
+                # fork: the workers start with everything imported (spawn would re-import numpy, …)
+                pool = stack.enter_context(multiprocessing.get_context("fork").Pool(min(jobs, len(steps))))
+                outcomes = pool.imap_unordered(run, enumerate(steps))
+            for _ in progress(_Finished(outcomes, steps, results)):
+                pass
+        figures.optimal_vs_latency(*results["optimal scales"], staging / "optimal_scale_vs_latency.png")
+        figures.ttest_grid(results["statistics"], staging / "ttests.png")
+        figures.mse_curve({m: results[f"louo {m}"] for m in STUDY_METRICS}, staging / "louo_mse.png")
         out_dir.mkdir(exist_ok=True)
         written = []
         for path in sorted(staging.iterdir()):
@@ -94,6 +107,67 @@ def analyze(
         raise AnalysisError(str(exc)) from None
     finally:
         shutil.rmtree(staging, ignore_errors=True)
+
+
+_HEATMAP = "heatmap"
+
+
+def _run_step(
+    indexed_step: tuple[int, str], *, frame: pd.DataFrame, staging: Path, w: float, n_repeats: int
+) -> tuple[int, object]:
+    """(index, the step's result or the error that stopped it); the step writes its files into staging.
+
+    The error is returned, not raised, so that the parent raises the one of the first failing step
+    in the steps' order, whichever worker finished first.
+    """
+    index, step = indexed_step
+    kind, _, name = step.partition(" ")
+    try:
+        if step == "statistics":
+            return index, _statistics(frame, staging)
+        if step == "optimal scales":
+            optimal, probabilities = _optimal_scales(frame, w)
+            optimal.to_csv(staging / "optimal_scales.csv", index=False)
+            probabilities.to_csv(staging / "optimal_scale_probabilities.csv", index=False)
+            return index, (optimal, probabilities)
+        if kind == _HEATMAP:
+            figures.user_heatmaps(frame, name, staging / f"heatmap_{name}.png")
+            return index, None
+        curve, per_user = louo_curve(frame, name, w=w, n_repeats=n_repeats)
+        curve.to_csv(staging / f"louo_{name}.csv", index=False)
+        per_user.to_csv(staging / f"louo_{name}_per_user.csv", index=False)
+        return index, curve
+    except (FitError, StatsError) as exc:
+        return index, exc
+
+
+class _Finished:
+    """The steps' names as they finish (results stored by name), with a length for progress bars.
+
+    A failure raises the error of the first failing step in the steps' order once every step before
+    it has finished, so any number of workers raises what one would.
+    """
+
+    def __init__(
+        self, outcomes: Iterable[tuple[int, object]], steps: list[str], results: dict[str, Any]
+    ) -> None:
+        self._outcomes, self._steps, self._results = outcomes, steps, results
+
+    def __len__(self) -> int:
+        return len(self._steps)
+
+    def __iter__(self) -> Iterator[str]:
+        failures: dict[int, Exception] = {}
+        done: set[int] = set()
+        for index, outcome in self._outcomes:
+            done.add(index)
+            if isinstance(outcome, FitError | StatsError):
+                failures[index] = outcome
+            else:
+                self._results[self._steps[index]] = outcome
+                yield self._steps[index]
+            if failures and done.issuperset(range(min(failures))):
+                raise failures[min(failures)]
 
 
 def _statistics(frame: pd.DataFrame, out: Path) -> dict[str, pd.DataFrame]:

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -106,6 +107,9 @@ def register(subparsers: Any, parent: argparse.ArgumentParser) -> dict[str, argp
     analyze.add_argument("--out", type=Path, required=True, help="output folder")
     analyze.add_argument("--w", type=float, default=0.5, help="weight of error in WP (default 0.5)")
     analyze.add_argument("--repeats", type=int, default=50, help="random subsets per n in leave-one-user-out")
+    analyze.add_argument(
+        "--jobs", type=int, default=os.cpu_count() or 1, help="worker processes (default: the CPU count)"
+    )
     analyze.set_defaults(handler=run_analyze)
 
     louo = subparsers.add_parser("louo", parents=[parent], help="leave-one-user-out MSE vs training points")
@@ -396,8 +400,12 @@ def run_analyze(args: argparse.Namespace) -> int:
 
     frame = _read_trials(args.trials)
     _check_w(args.w)
+    if args.jobs < 1:
+        raise UserError(f"--jobs must be ≥ 1, got {args.jobs}")
     try:
-        written = analyze(frame, args.out, w=args.w, n_repeats=args.repeats, progress=_progress)
+        written = analyze(
+            frame, args.out, w=args.w, n_repeats=args.repeats, jobs=args.jobs, progress=_progress
+        )
     except AnalysisError as exc:
         raise UserError(f"{args.trials}: {exc}") from None
     print(f"wrote {len(written)} files to {args.out}")

@@ -77,7 +77,10 @@ def register(subparsers: Any, parent: argparse.ArgumentParser) -> dict[str, argp
         "shipped with Telescale)",
     )
     p.add_argument(
-        "--jobs", type=int, default=os.cpu_count() or 1, help="worker processes (default: the CPU count)"
+        "--jobs",
+        type=int,
+        default=os.cpu_count() or 1,
+        help="worker processes, for the simulation and the analysis (default: the CPU count)",
     )
     # analyze's default: the subsets of one n are solved as one batch, so fewer barely save time
     p.add_argument(
@@ -194,6 +197,7 @@ def run_simulate_study(args: argparse.Namespace) -> int:
             out / "analysis",
             w=args.w,
             n_repeats=args.repeats,
+            jobs=args.jobs,
             progress=_progress,
         )
     except AnalysisError as exc:

@@ -118,6 +118,8 @@ def test_bad_arguments_exit_2(trials: Path, tmp_path: Path, capsys):
     assert code == 2 and "--w must be in [0, 1]" in err and not out_file.exists()
     code, _, err = run(["anova", str(trials), "--dv", "speed"], capsys)
     assert code == 2 and "no column 'speed'" in err
+    code, _, err = run(["analyze", str(trials), "--out", str(tmp_path / "results"), "--jobs", "0"], capsys)
+    assert code == 2 and "--jobs must be ≥ 1, got 0" in err and not (tmp_path / "results").exists()
     code, _, err = run(
         ["fit", str(tmp_path / "absent.csv"), "--user", "u0", "--metric", "wp", "--out", str(out_file)],
         capsys,
