@@ -35,7 +35,7 @@ import scipy.special
 import scipy.stats
 
 from modeling.bpr import N_FEATURES, NIG, FeatureScaler
-from modeling.optimal import WP, WPNormalisation, direction, metric_values
+from modeling.optimal import WP, WPNormalisation, design, direction
 from modeling.plans import DEFAULT_PRACTICE, Cell, Row, paper_grid, row_cell
 
 if TYPE_CHECKING:
@@ -120,9 +120,7 @@ class AdaptivePlan:
         if not measured:
             return np.empty((0, N_FEATURES)), np.empty(0)
         frame = pd.DataFrame(list(measured))
-        y = metric_values(frame, self.metric, w=self.w or 0.0, norm=self.normalisation)
-        Phi = self.scaler.features(frame["scale"].to_numpy(float), frame["latency_s"].to_numpy(float))
-        return Phi, y
+        return design(frame, self.scaler, self.metric, w=self.w or 0.0, norm=self.normalisation)
 
     def posterior(self, measured: Sequence[Row]) -> NIG:
         """The participant's posterior after the measured rows (the prior when there are none)."""

@@ -10,7 +10,7 @@ import pandas as pd
 
 from modeling.bpr import NIG, FeatureScaler, ImproperPosteriorError, ScaleFeature
 from modeling.model_file import ScaleModel
-from modeling.optimal import WP, Candidates, WPNormalisation, direction, metric_values
+from modeling.optimal import WP, Candidates, WPNormalisation, design, direction
 from modeling.priors import DEFAULT_REGULARISERS, fit_informative_prior, noninformative_posterior
 
 PRIORS: tuple[str, ...] = ("informative", "noninformative")
@@ -64,11 +64,9 @@ def prepare(
     except ValueError as exc:
         raise FitError(str(exc)) from None
     frames = {str(u): g for u, g in frame.groupby("user", sort=True)}
-    values = {u: metric_values(g, metric, w=w, norm=normalisation) for u, g in frames.items()}
-    features = {
-        u: scaler.features(g["scale"].to_numpy(float), g["latency_s"].to_numpy(float))
-        for u, g in frames.items()
-    }
+    designs = {u: design(g, scaler, metric, w=w, norm=normalisation) for u, g in frames.items()}
+    features = {u: Phi for u, (Phi, _) in designs.items()}
+    values = {u: y for u, (_, y) in designs.items()}
     return PreparedData(
         metric, w if metric == WP else None, normalisation, scaler, tuple(frames), features, values, frames
     )

@@ -77,6 +77,14 @@ def metric_values(frame: pd.DataFrame, metric: str, *, w: float, norm: WPNormali
     return frame[metric].to_numpy(float)
 
 
+def design(
+    frame: pd.DataFrame, scaler: FeatureScaler, metric: str, *, w: float, norm: WPNormalisation | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """(Φ, y) of trials-table rows: the features of their (scale, latency) and their metric values."""
+    y = metric_values(frame, metric, w=w, norm=norm)
+    return scaler.features(frame["scale"].to_numpy(float), frame["latency_s"].to_numpy(float)), y
+
+
 @dataclass(frozen=True)
 class Candidates:
     """Where s* is searched: a discrete grid of scales, or a closed interval."""

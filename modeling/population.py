@@ -32,7 +32,7 @@ import pandas as pd
 from modeling.bpr import NIG, FeatureScaler, ImproperPosteriorError, ScaleFeature
 from modeling.fitting import FitError, prepare
 from modeling.model_file import ScaleModel, _nig_from_json, _nig_to_json
-from modeling.optimal import WP, Candidates, WPNormalisation, best_scales, direction, metric_values
+from modeling.optimal import WP, Candidates, WPNormalisation, best_scales, design, direction
 from modeling.priors import DEFAULT_REGULARISERS, fit_informative_prior
 from modeling.trials import write_text_atomic
 
@@ -104,9 +104,9 @@ class PopulationPrior:
         predicts WP in those units, and a participant's few trials would give noisy, biased constants
         (all slow, say, would still centre at 0) that make their WP incomparable with the prior.
         """
-        y = metric_values(frame, self.metric, w=self.w or 0.0, norm=self.normalisation)  # only WP reads w
-        Phi = self.scaler.features(frame["scale"].to_numpy(float), frame["latency_s"].to_numpy(float))
-        return Phi, y
+        return design(
+            frame, self.scaler, self.metric, w=self.w or 0.0, norm=self.normalisation
+        )  # only WP reads w
 
     def optimal_scales(self, delay_s: np.ndarray, candidates: Candidates | None = None) -> np.ndarray:
         """s*(d) of the population's mean surface (the prior's m) at each delay."""
