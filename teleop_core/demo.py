@@ -81,6 +81,20 @@ def option_args(options: Sequence[str]) -> list[str]:
     return [arg for option in options for arg in ("-o", option)]
 
 
+def sim_operator_args(seed: int, task_dims: int, options: Sequence[str] = ()) -> list[str]:
+    """``telescale leader`` arguments of the simulated operator ``seed`` for a task of ``task_dims``."""
+    return [
+        "leader",
+        "--device",
+        "sim-operator",
+        "--seed",
+        str(seed),
+        "-o",
+        f"dims={task_dims}",
+        *option_args(options),
+    ]
+
+
 def follower_command(backend: str, options: Sequence[str], common: Sequence[str]) -> list[str]:
     """``telescale follower`` of ``backend`` with its config ``options`` (``KEY=VALUE``)."""
     return telescale_command("follower", "--backend", backend, *option_args(options), *common)
@@ -264,13 +278,9 @@ def run_demo(config: DemoConfig, *, out: Path | None = None) -> int:
             group.start(
                 "leader",
                 telescale_command(
-                    "leader",
-                    "--device",
-                    "sim-operator",
-                    "--seed",
-                    str(config.seed),
-                    "-o",
-                    f"dims={plugins.load(plugins.FOLLOWERS, config.follower).task_dims}",
+                    *sim_operator_args(
+                        config.seed, plugins.load(plugins.FOLLOWERS, config.follower).task_dims
+                    ),
                     *common,
                 ),
             )

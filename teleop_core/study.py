@@ -75,6 +75,7 @@ from teleop_core.demo import (
     gateway_command,
     loopback_role_args,
     option_args,
+    sim_operator_args,
     start_recorder,
     telescale_command,
 )
@@ -122,19 +123,9 @@ class Operator:
 
     def leader_args(self, task_dims: int, options: Sequence[str] = ()) -> list[str]:
         """The ``telescale leader`` arguments of this operator (``options``: extra ``-o KEY=VALUE``)."""
-        extra = option_args(options)
         if self.kind == "mouse":
-            return ["leader", "--device", "mouse", *extra]
-        return [
-            "leader",
-            "--device",
-            "sim-operator",
-            "--seed",
-            str(self.seed),
-            "-o",
-            f"dims={task_dims}",
-            *extra,
-        ]
+            return ["leader", "--device", "mouse", *option_args(options)]
+        return sim_operator_args(self.seed, task_dims, options)
 
 
 def check_participant(participant: str) -> str:
