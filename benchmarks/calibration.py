@@ -44,7 +44,16 @@ from common import write_results
 
 from modeling.calibration import AdaptivePlan
 from modeling.optimal import best_scales, direction
-from modeling.plans import PAPER_LATENCIES_S, Cell, FixedOrderPlan, Plan, Row, paper_grid, participant_seed
+from modeling.plans import (
+    PAPER_LATENCIES_S,
+    BudgetPlan,
+    Cell,
+    FixedOrderPlan,
+    Plan,
+    Row,
+    paper_grid,
+    participant_seed,
+)
 from modeling.population import PopulationPrior, fit_population_prior
 from teleop_core.offline import simulate_cell
 
@@ -57,7 +66,7 @@ REGRET_AT = (0, 4, 8, 12, 16, 20, 24)
 
 
 @dataclass(frozen=True)
-class RandomPlan:
+class RandomPlan(BudgetPlan):
     """Baseline: every trial a cell drawn uniformly from the grid, with replacement."""
 
     grid: tuple[Cell, ...]
@@ -66,13 +75,7 @@ class RandomPlan:
     practice: tuple[Cell, ...] = ()
     name: str = "random"
 
-    @property
-    def planned_trials(self) -> int:
-        return self.budget
-
-    def next_cell(self, measured: Sequence[Row]) -> Cell | None:
-        if len(measured) >= self.budget:
-            return None
+    def choose(self, measured: Sequence[Row]) -> Cell:
         return self.grid[int(np.random.default_rng([self.seed, len(measured)]).integers(len(self.grid)))]
 
     def to_json(self) -> dict[str, Any]:

@@ -36,7 +36,7 @@ import scipy.stats
 
 from modeling.bpr import N_FEATURES, NIG, FeatureScaler
 from modeling.optimal import WP, WPNormalisation, design, direction
-from modeling.plans import DEFAULT_PRACTICE, Cell, Row, paper_grid, row_cell
+from modeling.plans import DEFAULT_PRACTICE, BudgetPlan, Cell, Row, paper_grid, row_cell
 
 if TYPE_CHECKING:
     from modeling.population import PopulationPrior
@@ -47,7 +47,7 @@ _TIE_RELATIVE = 1e-9
 
 
 @dataclass(frozen=True)
-class AdaptivePlan:
+class AdaptivePlan(BudgetPlan):
     """A plan that picks each measured trial's cell from the posterior; ``budget`` trials in all."""
 
     prior: NIG
@@ -99,13 +99,7 @@ class AdaptivePlan:
             practice=tuple(practice),
         )
 
-    @property
-    def planned_trials(self) -> int:
-        return self.budget
-
-    def next_cell(self, measured: Sequence[Row]) -> Cell | None:
-        if len(measured) >= self.budget:
-            return None
+    def choose(self, measured: Sequence[Row]) -> Cell:
         gains = self.expected_gains(self.posterior(measured))
         # the least-run cells only: every cell once before any runs twice, as in the paper's one
         # trial per cell. The knowledge gradient alone keeps returning to the few corner cells that

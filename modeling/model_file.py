@@ -126,7 +126,7 @@ class ScaleModel:
             "normalisation": None if self.normalisation is None else self.normalisation.to_json(),
             "feature_scaling": self.scaler.to_json(),
             "prior": self.prior,
-            "posterior": _nig_to_json(self.posterior),
+            "posterior": nig_to_json(self.posterior),
             "candidates": self.candidates.to_json(),
             "delay_range_s": [lo, hi],
             "n_points": self.n_points,
@@ -167,7 +167,7 @@ class ScaleModel:
     def _from_json(cls, obj: dict[str, Any]) -> ScaleModel:
         metric = str(obj["metric"])
         direction(metric)
-        posterior = _nig_from_json(obj["posterior"])
+        posterior = nig_from_json(obj["posterior"], what="posterior")
         posterior.require_proper()
         lo, hi = (float(v) for v in obj["delay_range_s"])
         table_delay = np.asarray(obj["table"]["latency_s"], dtype=float)
@@ -196,17 +196,17 @@ class ScaleModel:
         )
 
 
-def _nig_to_json(nig: NIG) -> dict[str, Any]:
+def nig_to_json(nig: NIG) -> dict[str, Any]:
+    """An NIG as the JSON of model and population prior files: m, V (not the precision), a, b."""
     return {"m": nig.m.tolist(), "V": nig.V.tolist(), "a": nig.a, "b": nig.b}
 
 
-def _nig_from_json(obj: dict[str, Any]) -> NIG:
+def nig_from_json(obj: dict[str, Any], *, what: str) -> NIG:
+    """The NIG ``nig_to_json`` wrote; ``ValueError``s name it as ``what`` ("posterior", "prior")."""
     m = np.asarray(obj["m"], dtype=float)
     V = np.asarray(obj["V"], dtype=float)
     if m.shape != (N_FEATURES,) or V.shape != (N_FEATURES, N_FEATURES) or not np.allclose(V, V.T):
-        raise ValueError(
-            f"posterior needs m of length {N_FEATURES} and a symmetric {N_FEATURES}×{N_FEATURES} V"
-        )
+        raise ValueError(f"{what} needs m of length {N_FEATURES} and a symmetric {N_FEATURES}×{N_FEATURES} V")
     if not (np.all(np.isfinite(m)) and np.all(np.isfinite(V))):
-        raise ValueError("posterior m and V must be finite")
+        raise ValueError(f"{what} m and V must be finite")
     return NIG.from_covariance(m, V, float(obj["a"]), float(obj["b"]))

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
@@ -100,6 +101,24 @@ class Plan(Protocol):
         ...
 
     def to_json(self) -> dict[str, Any]: ...
+
+
+class BudgetPlan(ABC):
+    """A plan of ``budget`` measured trials, each one's cell picked by ``choose`` (the adaptive plan,
+    the benchmarks' baselines): the budget is kept here, so all of them stop alike."""
+
+    budget: int
+
+    @property
+    def planned_trials(self) -> int:
+        return self.budget
+
+    def next_cell(self, measured: Sequence[Row]) -> Cell | None:
+        return self.choose(measured) if len(measured) < self.budget else None
+
+    @abstractmethod
+    def choose(self, measured: Sequence[Row]) -> Cell:
+        """The next trial's cell after ``measured``, some of the budget being left."""
 
 
 @dataclass(frozen=True)

@@ -31,7 +31,7 @@ import pandas as pd
 
 from modeling.bpr import NIG, FeatureScaler, ImproperPosteriorError, ScaleFeature
 from modeling.fitting import FitError, prepare
-from modeling.model_file import ScaleModel, _nig_from_json, _nig_to_json
+from modeling.model_file import ScaleModel, nig_from_json, nig_to_json
 from modeling.optimal import WP, Candidates, WPNormalisation, best_scales, design, direction
 from modeling.priors import DEFAULT_REGULARISERS, fit_informative_prior
 from modeling.trials import write_text_atomic
@@ -39,6 +39,7 @@ from modeling.trials import write_text_atomic
 PRIOR_FORMAT = "telescale-population-prior"
 PRIOR_VERSION = 1
 DEFAULT_PRIOR_FILE = "population_prior.json"  # in the package folder modeling/data/
+SHIPPED_PRIOR = "default"  # the name a --prior-file argument gives the prior shipped with the package
 
 
 class PriorFileError(ValueError):
@@ -97,6 +98,12 @@ class PopulationPrior:
         with resources.as_file(resources.files("modeling") / "data" / DEFAULT_PRIOR_FILE) as path:
             return cls.load(path)
 
+    @classmethod
+    def resolve(cls, arg: str | os.PathLike[str] | None) -> PopulationPrior:
+        """The prior a --prior-file argument names (``prior_file_path``): its file, or the shipped one."""
+        path = prior_file_path(arg)
+        return cls.default() if path is None else cls.load(path)
+
     def values(self, frame: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
         """(Φ, y) of the rows of frame (one participant's trials) in this prior's units.
 
@@ -122,7 +129,7 @@ class PopulationPrior:
             "users": list(self.users),
             "regulariser": self.regulariser,
             "regulariser_chosen_by": "leave-one-user-out predictive MSE",
-            **_nig_to_json(self.prior),
+            **nig_to_json(self.prior),
         }
 
     def to_json(self) -> dict[str, Any]:
@@ -135,7 +142,7 @@ class PopulationPrior:
             "w": self.w,
             "normalisation": None if self.normalisation is None else self.normalisation.to_json(),
             "feature_scaling": self.scaler.to_json(),
-            "prior": _nig_to_json(self.prior),
+            "prior": nig_to_json(self.prior),
             "candidates": self.candidates.to_json(),
             "users": list(self.users),
             "latencies_s": list(self.latencies_s),
@@ -157,7 +164,7 @@ class PopulationPrior:
                 raise ValueError("normalisation standard deviations must be > 0")
         elif w is not None or normalisation is not None:
             raise ValueError(f"w and normalisation must be null for metric {metric!r}")
-        prior = _nig_from_json(obj["prior"])
+        prior = nig_from_json(obj["prior"], what="prior")
         try:
             prior.require_proper()
         except ImproperPosteriorError as exc:
@@ -190,6 +197,13 @@ class PopulationPrior:
             source=source,
             latencies_s=tuple(float(d) for d in latencies_s),
         )
+
+
+def prior_file_path(arg: str | os.PathLike[str] | None) -> Path | None:
+    """The file a --prior-file argument names; None for the shipped prior (no argument, or 'default')."""
+    if arg is None or os.fspath(arg) == SHIPPED_PRIOR:
+        return None
+    return Path(arg)
 
 
 def fit_population_prior(
@@ -285,8 +299,10 @@ __all__ = [
     "DEFAULT_PRIOR_FILE",
     "PRIOR_FORMAT",
     "PRIOR_VERSION",
+    "SHIPPED_PRIOR",
     "PopulationPrior",
     "PriorFileError",
     "fit_participant",
     "fit_population_prior",
+    "prior_file_path",
 ]

@@ -20,11 +20,13 @@ of the subsets. The held-out log evidence of every λ is kept beside it as a dia
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.linalg.lapack
 import scipy.optimize
 import scipy.special
 
@@ -38,11 +40,20 @@ MIN_NONINFORMATIVE_POINTS = N_FEATURES + 1
 
 _TRIL = np.tril_indices(N_FEATURES)
 _DIAG_IN_TRIL = np.flatnonzero(_TRIL[0] == _TRIL[1])
+_DIAG = np.arange(N_FEATURES)
 _N_THETA = N_FEATURES + 2 + len(_TRIL[0])
+_LOG_DIAG = N_FEATURES + 2 + _DIAG_IN_TRIL  # where θ holds log L_ii
 _LOG_BOUND = 12.0  # e^±12 spans every plausible a, b and Cholesky pivot of standardised data
+_BOUNDS = [(None, None)] * N_FEATURES + [(-_LOG_BOUND, _LOG_BOUND)] * 2
+_BOUNDS += [(-_LOG_BOUND, _LOG_BOUND) if i in _DIAG_IN_TRIL else (None, None) for i in range(len(_TRIL[0]))]
 # leave-one-out folds only score λ: a looser stop (relative change of the objective) saves ~30 % of
-# their evaluations and moves their MSE by ~1e-4 relative, far below the differences between λ
+# their evaluations and moves their MSE by ~1e-4 relative for WP, up to ~1e-2 for the total error
+# (against fits to ftol 1e-15); that can swap two λ only where their scores are that close, so a
+# swap costs at most that much held-out fit
 _FOLD_FTOL = 1e-6
+# L-BFGS-B's default memory of 10 steps is short for these ill-conditioned 35-parameter fits: a memory
+# as long as θ takes ~30 % fewer evaluations and ends nearer the optimum (measured against tight fits)
+_LBFGS_MEMORY = _N_THETA
 _MIN_SCORED_POINTS = 3
 
 
@@ -175,9 +186,14 @@ class _SufficientStats:
             np.array([len(y) for _, y in datasets], dtype=float),
         )
 
-    @property
+    # one maximisation evaluates the evidence of the same stats tens of times: data-only terms are cached
+    @functools.cached_property
     def gram_total(self) -> np.ndarray:
         return self.gram.sum(axis=0)
+
+    @functools.cached_property
+    def log_pi_terms(self) -> np.ndarray:
+        return self.n / 2 * math.log(math.pi)
 
     @property
     def n_users(self) -> int:
@@ -190,7 +206,7 @@ class _SufficientStats:
 def _unpack(theta: np.ndarray) -> tuple[np.ndarray, float, float, np.ndarray]:
     chol = np.zeros((N_FEATURES, N_FEATURES))
     chol[_TRIL] = theta[N_FEATURES + 2 :]
-    np.fill_diagonal(chol, np.exp(np.diag(chol)))
+    chol[_DIAG, _DIAG] = np.exp(theta[_LOG_DIAG])
     return theta[:N_FEATURES].copy(), math.exp(theta[N_FEATURES]), math.exp(theta[N_FEATURES + 1]), chol
 
 
@@ -214,18 +230,14 @@ def _log_evidences(theta: np.ndarray, stats: _SufficientStats) -> np.ndarray:
 def _maximise(
     theta0: np.ndarray, stats: _SufficientStats, lam: float, *, ftol: float | None = None
 ) -> np.ndarray:
-    bounds = [(None, None)] * N_FEATURES + [(-_LOG_BOUND, _LOG_BOUND)] * 2
-    bounds += [
-        (-_LOG_BOUND, _LOG_BOUND) if i in _DIAG_IN_TRIL else (None, None) for i in range(len(_TRIL[0]))
-    ]
     result = scipy.optimize.minimize(
         _negative_objective,
         theta0,
         args=(stats, lam),
         jac=True,
         method="L-BFGS-B",
-        bounds=bounds,
-        options={} if ftol is None else {"ftol": ftol},
+        bounds=_BOUNDS,
+        options={"maxcor": _LBFGS_MEMORY} | ({} if ftol is None else {"ftol": ftol}),
     )
     return result.x
 
@@ -242,49 +254,50 @@ def _evidence_terms(
 
     Uses S = I + ΦVΦᵀ only through p×p identities: S⁻¹ = I − ΦV*Φᵀ (Woodbury), |S| = |V*⁻¹||V|.
     """
+    # cost per call is numpy's per-call overhead on (U, 6, 6) batches, hence the few, fused calls
     m, a, b, chol = _unpack(theta)
-    chol_inv = np.linalg.inv(chol)
+    chol_inv = scipy.linalg.lapack.dtrtri(chol, lower=1)[0]
     V_inv = chol_inv.T @ chol_inv
     prec_post = V_inv + stats.gram
     V_post = np.linalg.inv(prec_post)
     gram_m = stats.gram @ m
     g = stats.phi_y - gram_m  # Φᵀ(y − Φm)
     V_post_g = (V_post @ g[:, :, None])[:, :, 0]
-    rr = stats.yy - 2 * (stats.phi_y @ m) + gram_m @ m
-    a_post = a + rr - np.sum(g * V_post_g, axis=1)
+    # (yᵀy − 2mᵀΦᵀy + mᵀΦᵀΦm) − gᵀV*g
+    a_post = a + stats.yy - ((stats.phi_y + g) @ m) - (g * V_post_g).sum(axis=1)
     b_post = b + stats.n
-    logdet_V = 2.0 * float(np.log(np.diag(chol)).sum())
+    log_a_post = np.log(a_post)
+    logdet_V = 2.0 * float(theta[_LOG_DIAG].sum())
     logdet_prec_post = np.linalg.slogdet(prec_post)[1]
     logp = (
         scipy.special.gammaln(b_post / 2)
-        - scipy.special.gammaln(b / 2)
-        + b / 2 * math.log(a)
-        - b_post / 2 * np.log(a_post)
-        - 0.5 * (logdet_prec_post + logdet_V)
-        - stats.n / 2 * math.log(math.pi)
+        + (b / 2 * math.log(a) - math.lgamma(b / 2) - 0.5 * logdet_V)
+        - b_post / 2 * log_a_post
+        - 0.5 * logdet_prec_post
+        - stats.log_pi_terms
     )
-    penalty = lam * (float(np.trace(V_inv)) + logdet_V)
+    penalty = lam * (float(V_inv.trace()) + logdet_V)
     if not gradient:
         return logp, penalty, np.empty(0)
     u = g - (stats.gram @ V_post_g[:, :, None])[:, :, 0]  # ΦᵀS⁻¹(y − Φm)
     weight = b_post / a_post
     d_m = weight @ u
     # Σ_u ΦᵀS⁻¹Φ with ΦᵀS⁻¹Φ = G − G V* G
-    phi_s_phi = stats.gram_total - np.sum(stats.gram @ V_post @ stats.gram, axis=0)
+    phi_s_phi = stats.gram_total - (stats.gram @ V_post @ stats.gram).sum(axis=0)
     d_V = 0.5 * (u.T * weight) @ u - 0.5 * phi_s_phi + lam * (V_inv @ V_inv - V_inv)
-    d_log_a = float(np.sum(b / 2 - a * b_post / (2 * a_post)))
-    digamma_b = scipy.special.digamma(b / 2)
+    n_users = stats.n_users
+    d_log_a = n_users * b / 2 - a / 2 * float(weight.sum())
     d_log_b = (
         0.5
         * b
-        * float(
-            np.sum(scipy.special.digamma(b_post / 2) - np.log(a_post))
-            + stats.n_users * (math.log(a) - digamma_b)
+        * (
+            float(scipy.special.digamma(b_post / 2).sum() - log_a_post.sum())
+            + n_users * (math.log(a) - float(scipy.special.digamma(b / 2)))
         )
     )
     d_chol = 2.0 * d_V @ chol
     d_chol_vec = d_chol[_TRIL]
-    d_chol_vec[_DIAG_IN_TRIL] *= np.diag(chol)  # chain rule through L_ii = exp(θ)
+    d_chol_vec[_DIAG_IN_TRIL] *= chol[_DIAG, _DIAG]  # chain rule through L_ii = exp(θ)
     return logp, penalty, np.concatenate([d_m, [d_log_a, d_log_b], d_chol_vec])
 
 

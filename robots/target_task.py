@@ -103,6 +103,9 @@ class TargetTask(ABC):
         self.trial = first_trial - 1  # the session's number of the current trial
         self.clicks_total = 0
         self._events: list[TaskOccurrence] = []
+        # the follower sends the view every cycle, and only a click or a new trial changes it
+        self._view: TaskView | None = None
+        self._view_key: tuple[int, int] | None = None
         self._start_trial()
 
     @abstractmethod
@@ -194,6 +197,12 @@ class TargetTask(ABC):
         return row
 
     def view(self) -> TaskView:
+        key = (self.trial, self.clicks_total)
+        if self._view is None or key != self._view_key:
+            self._view, self._view_key = self._new_view(), key
+        return self._view
+
+    def _new_view(self) -> TaskView:
         if self.done:
             return TaskView(
                 trial=self.trial,

@@ -24,18 +24,17 @@ class Deadlines:
         self.period_s = 1.0 / rate_hz
         self._start_s = now_s
         self._k = 1
+        self.next_s = now_s + self.period_s  # the k-th deadline, start + k·period: never accumulated
         self.overruns = 0
-
-    @property
-    def next_s(self) -> float:
-        return self._start_s + self._k * self.period_s
 
     def advance(self, now_s: float) -> None:
         self._k += 1
+        self.next_s = self._start_s + self._k * self.period_s
         if now_s > self.next_s:
             missed = int((now_s - self._start_s) / self.period_s) + 1 - self._k
             self.overruns += missed
             self._k += missed
+            self.next_s = self._start_s + self._k * self.period_s
 
     def sleep_until_next(self, clock: Clock = monotonic, stop: threading.Event | None = None) -> None:
         delay_s = self.next_s - clock()

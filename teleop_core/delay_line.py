@@ -14,7 +14,7 @@ import heapq
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Generic, Literal, Protocol, TypeVar
+from typing import Generic, Literal, NamedTuple, Protocol, TypeVar
 
 import numpy as np
 
@@ -163,8 +163,9 @@ class TraceDelay:
         return self.delay_at(elapsed_s)
 
 
-@dataclass(frozen=True)
-class Released(Generic[T]):
+class Released(NamedTuple, Generic[T]):
+    """A message with its push and due times (a tuple: one is made per message, ~1000 a second)."""
+
     item: T
     pushed_s: float
     due_s: float

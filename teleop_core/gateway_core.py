@@ -89,11 +89,13 @@ class GatewayCore:
 
     # --- releases -------------------------------------------------------------------------------
     def next_due_s(self) -> float | None:
-        dues = [d for d in (self.forward.next_due_s(), self.back.next_due_s()) if d is not None]
-        return min(dues) if dues else None
+        forward_s, back_s = self.forward.next_due_s(), self.back.next_due_s()
+        if forward_s is None or back_s is None:
+            return back_s if forward_s is None else forward_s
+        return min(forward_s, back_s)
 
-    def release(self, now_s: float) -> tuple[list[FollowerCommand], list[bytes]]:
-        """Everything due now: commands for the follower and feedback payloads for the leader."""
+    def release(self, now_s: float) -> tuple[list[FollowerCommand], list[Feedback]]:
+        """Everything due now: commands for the follower and feedback for the leader."""
         commands = [
             self._command(released.item, released.pushed_s, now_s) for released in self.forward.pop_due(now_s)
         ]
@@ -107,7 +109,7 @@ class GatewayCore:
                 self._last_echo_s = state.gateway_t_s
                 self.rtt.add(sent_s=state.gateway_t_s, now_s=now_s, held_s=echo_hold_s(state))
             self.last_return_delay_s = now_s - released.pushed_s
-            feedback.append(released.item.payload)
+            feedback.append(released.item)
         self.forwarded += len(commands)
         self.returned += len(feedback)
         return commands, feedback

@@ -10,9 +10,9 @@ each step the earliest of them runs; at equal times a release goes first (what i
 before the cycle that reads it), then the follower, the leader, and the status.
 
 Between the cores it does what the live shells and the demo do: the leader keeps only the newest
-feedback (it travels as the bytes the follower sent, decoded when the leader reads it) and reads
-it at its next sample; task events go to the gateway's ``on_task_event`` and, with the status, to
-a ``TrialCollector``, whose rows are those of the live demo. As live, the follower and the gateway
+feedback and reads it at its next sample (here the state the follower made: no bytes travel, so
+none are encoded or decoded); task events go to the gateway's ``on_task_event`` and, with the
+status, to a ``TrialCollector``, whose rows are those of the live demo. As live, the follower and the gateway
 run before the leader starts (here: from the follower's first state on, so the gateway starts
 following from where the follower is). The run ends when the task is done, when the device has
 nothing more to send, or at ``limit_s``.
@@ -36,12 +36,13 @@ from teleop_core.delay_line import DelayLine, DelayModel, FixedDelay
 from teleop_core.follower_core import FollowerCore
 from teleop_core.gateway_core import GatewayCore
 from teleop_core.leader_core import LeaderCore
-from teleop_core.messages import FollowerState, GatewayStatus, TaskEvent, decode, encode
+from teleop_core.messages import FollowerState, GatewayStatus, TaskEvent
 from teleop_core.scaling import FixedScale, ScalePolicy
 from teleop_core.session import Row, TrialCollector
 
 # the ids the live roles use by default
 LEADER_ID, GATEWAY_ID, FOLLOWER_ID = "leader", "gateway", "follower"
+NO_PAYLOAD = b""  # what the gateway would forward as it arrived; offline the state itself travels
 
 
 class OfflineError(RuntimeError):
@@ -106,7 +107,7 @@ def run_offline(
     next_sample_s = leader.start_s  # the leader samples as it starts, then at its rate
     next_cycle_s, next_state_s, next_status_s = cycles.next_s, state_ticks.next_s, status_ticks.next_s
     due_s = math.inf  # the gateway's next release; only an arrival or a release changes it
-    feedback: bytes | None = None  # the newest feedback the leader has not read yet
+    feedback: FollowerState | None = None  # the newest feedback the leader has not read yet
 
     while True:
         now_s = min(due_s, next_cycle_s, next_sample_s, next_status_s)
@@ -114,12 +115,12 @@ def run_offline(
             break
         run.end_s = now_s
         if due_s <= now_s:
-            commands, payloads = gateway.release(now_s)
+            commands, returned = gateway.release(now_s)
             due_s = _due(gateway)
             for command in commands:
                 follower.on_command(command, now_s)
-            if payloads:
-                feedback = payloads[-1]  # the leader keeps only the newest
+            if returned:
+                feedback = returned[-1].state  # the leader keeps only the newest
         elif next_cycle_s <= now_s:
             follower.tick(cycles.period_s, now_s)
             cycles.advance(now_s)
@@ -128,7 +129,7 @@ def run_offline(
                 state = follower.state(now_s)
                 state_ticks.advance(now_s)
                 next_state_s = state_ticks.next_s
-                due_s = _earliest(due_s, gateway.on_state(state, encode(state), now_s))
+                due_s = _earliest(due_s, gateway.on_state(state, NO_PAYLOAD, now_s))
             for pending in follower.take_events(now_s):
                 event = pending.build()
                 run.events.append(event)
@@ -139,7 +140,7 @@ def run_offline(
                 break
         elif next_sample_s <= now_s:
             if feedback is not None:
-                leader.on_feedback(decode(feedback, FollowerState), now_s)
+                leader.on_feedback(feedback, now_s)
                 feedback = None
             sample = leader.sample(now_s)
             if sample is None:

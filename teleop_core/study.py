@@ -392,7 +392,7 @@ class Study:
 def load_prior(path: Path | None, *, follower: str, metric: str | None) -> PopulationPrior:
     """The population prior, checked against the follower's task and the metric asked for."""
     try:
-        prior = PopulationPrior.default() if path is None else PopulationPrior.load(path)
+        prior = PopulationPrior.resolve(path)
     except PriorFileError as exc:
         raise StudyError(f"--prior-file: {exc}") from None
     name = "the shipped population prior" if path is None else f"the prior {path}"

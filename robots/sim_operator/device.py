@@ -87,19 +87,14 @@ class SimOperatorDevice(LeaderDevice):
         if self.config.dims == 3 and self._seen_3d:
             return
         task = feedback.task
-        points = [("instrument", feedback.position)]
-        if task is not None:
-            points.append(("target", task.target))
-            if task.next_target is not None:
-                points.append(("next target", task.next_target))
-        off_plane = [(what, point[2]) for what, point in points if point[2] != 0.0]
+        off_plane = _off_plane(feedback)
         joints = len(feedback.joint_positions)
         if self.config.dims == 2:
             if joints or off_plane:
                 evidence = (
                     f"it reports {joints} joint positions"
                     if joints
-                    else f"its {off_plane[0][0]} is at z = {off_plane[0][1]:g}, off the 2D task's z = 0 plane"
+                    else f"its {off_plane[0]} is at z = {off_plane[1]:g}, off the 2D task's z = 0 plane"
                 )
                 raise DimensionMismatchError(
                     f"{self}: the follower's task is 3D ({evidence}) but this operator has dims=2: "
@@ -117,7 +112,21 @@ class SimOperatorDevice(LeaderDevice):
     def _px(self, point: tuple[float, ...]) -> tuple[float, ...]:
         """The first ``dims`` coordinates of a point in the operator model's px."""
         unit = self.config.unit_per_px
-        return tuple(c / unit for c in point[: self.config.dims])
+        return tuple([c / unit for c in point[: self.config.dims]])
+
+
+def _off_plane(feedback: FollowerState) -> tuple[str, float] | None:
+    """The first of the instrument, the target and the next target that is off z = 0, with its z."""
+    task = feedback.task
+    points = (
+        ("instrument", feedback.position),
+        ("target", None if task is None else task.target),
+        ("next target", None if task is None else task.next_target),
+    )
+    for what, point in points:
+        if point is not None and point[2] != 0.0:
+            return what, point[2]
+    return None
 
 
 def _xy(point: tuple[float, ...]) -> str:

@@ -333,7 +333,7 @@ class SimOperator:
         else:
             self._advance(now_s)
         self._record_efference(now_s)
-        return HandOutput(tuple(float(v) for v in self._hand_px), self._clutch, self._clicks)
+        return HandOutput(tuple(self._hand_px.tolist()), self._clutch, self._clicks)
 
     def _advance(self, now_s: float) -> None:
         decided = False  # one decision per tick: a wait with nothing to do retries at the next tick
@@ -460,4 +460,5 @@ class SimOperator:
         return max(fraction, 0.0)
 
     def _clamped(self, position_px: np.ndarray) -> np.ndarray:
-        return np.clip(position_px, self._lower_px, self._upper_px)
+        # np.clip's, without its dispatch overhead (several µs, on every tick)
+        return np.minimum(np.maximum(position_px, self._lower_px), self._upper_px)

@@ -438,7 +438,7 @@ def _load_prior(path: Path) -> Any:
     from modeling.population import PopulationPrior, PriorFileError
 
     try:
-        return PopulationPrior.default() if str(path) == "default" else PopulationPrior.load(path)
+        return PopulationPrior.resolve(path)
     except PriorFileError as exc:
         raise UserError(str(exc)) from None
 

@@ -25,7 +25,7 @@ from typing import Any
 
 from modeling.plans import PLANS
 from teleop_core.cli import UserError
-from teleop_core.cli.study import SHIPPED_PRIOR, add_protocol_arguments, float_list
+from teleop_core.cli.study import add_protocol_arguments, float_list
 
 log = logging.getLogger(__name__)
 
@@ -114,6 +114,7 @@ def run_simulate_study(args: argparse.Namespace) -> int:
     _prepare_out(out, force=args.force)
     # imported once the input is known to be good: the analysis's imports take seconds
     from modeling.analysis import AnalysisError, analyze
+    from modeling.population import prior_file_path
     from modeling.simulated_study import simulate_study
     from modeling.trials import read_trials, write_text_atomic, write_trials
     from teleop_core.cli.analysis import _progress
@@ -149,7 +150,7 @@ def run_simulate_study(args: argparse.Namespace) -> int:
     practice = [row for result in results for row in result.practice]
     write_trials(rows, out / "trials.csv")
     write_trials(practice, out / "practice.csv")
-    prior_path = _prior_path(args)  # None: the shipped prior, as a live study records it
+    prior_path = prior_file_path(args.prior_file)  # None: the shipped prior, as a live study records it
     study = {
         "format": "telescale-simulated-study",
         "version": 1,
@@ -225,6 +226,7 @@ def _study_config(args: argparse.Namespace) -> Any:
     if args.prior_file is not None and args.plan != "adaptive":
         raise UserError(f"--prior-file is for --plan adaptive; plan {args.plan} does not use a prior")
     # the live study's own checks of these flags (it loads the loop; so does the simulation)
+    from modeling.population import prior_file_path
     from modeling.simulated_study import StudyConfig
     from teleop_core.study import build_grid, load_prior, practice_cells
 
@@ -233,7 +235,7 @@ def _study_config(args: argparse.Namespace) -> Any:
         practice = practice_cells(args.practice)
         prior = None
         if args.plan == "adaptive":
-            prior = load_prior(_prior_path(args), follower="cursor2d", metric=None)
+            prior = load_prior(prior_file_path(args.prior_file), follower="cursor2d", metric=None)
         return StudyConfig(
             users=args.users,
             seed=args.seed,
@@ -246,13 +248,6 @@ def _study_config(args: argparse.Namespace) -> Any:
         )
     except ValueError as exc:  # a StudyError too: one line either way
         raise UserError(str(exc)) from None
-
-
-def _prior_path(args: argparse.Namespace) -> Path | None:
-    """The --prior-file; None for the prior shipped with Telescale."""
-    if args.prior_file is None or args.prior_file == Path(SHIPPED_PRIOR):
-        return None
-    return args.prior_file
 
 
 def _prepare_out(out: Path, *, force: bool) -> None:

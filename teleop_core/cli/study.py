@@ -19,8 +19,6 @@ from teleop_core.cli.analysis import FIT_METRICS
 
 PAPER_LATENCIES = ",".join(f"{d:g}" for d in PAPER_LATENCIES_S)
 PAPER_SCALES_TEXT = ",".join(f"{s:g}" for s in PAPER_SCALES)
-# --prior-file default: the population prior shipped with Telescale, as for 'telescale fit'
-SHIPPED_PRIOR = "default"
 
 
 def register(subparsers: Any, parent: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
@@ -95,7 +93,6 @@ def register(subparsers: Any, parent: argparse.ArgumentParser) -> dict[str, argp
     run.add_argument(
         "--prior-file",
         type=Path,
-        default=Path(SHIPPED_PRIOR),
         metavar="FILE|default",
         help="population prior file ('telescale prior fit'; default: 'default', the one shipped with Telescale)",
     )
@@ -148,6 +145,7 @@ def float_list(text: str, flag: str) -> tuple[float, ...]:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from modeling.population import prior_file_path
     from teleop_core.study import Operator, StudyConfig, StudyError, run_study
 
     if not args.out.parent.is_dir():
@@ -166,7 +164,7 @@ def _run(args: argparse.Namespace) -> int:
             follower_options=tuple(args.follower_options),
             leader_options=tuple(args.leader_options),
             metric=args.metric,
-            prior=None if args.prior_file == Path(SHIPPED_PRIOR) else args.prior_file,
+            prior=prior_file_path(args.prior_file),
             resume=args.resume,
             max_trials=args.max_trials,
             trial_timeout_s=args.trial_timeout_s,

@@ -78,7 +78,10 @@ class FollowerTaskCheck:
     The liveliness callback only notes the appearance; a worker thread (started at the first one)
     queries the configuration, so the gateway's loop never waits on the bus. Until the follower that
     appeared last passed, ``verified`` is clear and the gateway relays nothing; a mismatch is kept,
-    ``on_failure`` is called, and the loop's ``raise_if_failed`` raises it. ``close`` ends the worker.
+    ``on_failure`` is called, and the loop's ``raise_if_failed`` raises it. A check that cannot be
+    done (no answer, a Zenoh error) fails the same way: a model's scale must not drive a follower
+    whose task is unknown, and the worker must not die unseen with the gateway relaying nothing.
+    ``close`` ends the worker.
     """
 
     QUERIES = 3  # a follower serves its configuration before its token appears; retries cover a slow reply
@@ -130,15 +133,22 @@ class FollowerTaskCheck:
                     return
                 checked = self._appearances
             error: FollowerTaskError | None = None
+            backend: str | None = None
             try:
                 backend = self._query_backend()
             except FollowerTaskError as exc:
                 error = exc
+            except Exception as exc:  # else this thread would end unseen, and the gateway relay nothing
+                error = FollowerTaskError(
+                    f"could not check that {self._key} runs the scale model's task {self.task!r} "
+                    f"({type(exc).__name__}: {exc}); not relaying to a follower of unknown task"
+                )
             with self._changed:
                 if self._closed or self._appearances != checked:
                     continue  # the follower appeared again meanwhile: that appearance is checked instead
                 if error is None:
-                    log.info("%s runs %r, the scale model's task", self._key, backend)
+                    if backend is not None:  # None: closed meanwhile
+                        log.info("%s runs %r, the scale model's task", self._key, backend)
                     self.verified.set()
                     continue
                 self._error = error
@@ -193,8 +203,8 @@ def run_gateway(config: GatewayConfig, bus: Bus, stop: threading.Event, clock: C
         out_commands, out_feedback = core.release(now_s)
         for command in out_commands:
             commands.put(command)
-        for payload in out_feedback:
-            feedback.put_bytes(payload)
+        for item in out_feedback:
+            feedback.put_bytes(item.payload)
 
     def arrived(due_s: float | None) -> None:  # call holding ``wake``
         if due_s is None:

@@ -87,11 +87,12 @@ def _write(tmp_path, obj) -> str:
         (lambda o: {**o, "format": "other"}, "not a Telescale scale model"),
         (lambda o: {**o, "version": 99}, "version 99"),
         (lambda o: {k: v for k, v in o.items() if k != "posterior"}, "missing field 'posterior'"),
-        (lambda o: {**o, "posterior": {**o["posterior"], "V": [[1.0]]}}, "symmetric 6×6 V"),
+        (lambda o: {**o, "posterior": {**o["posterior"], "V": [[1.0]]}}, "posterior needs m of length 6 and a symmetric 6×6 V"),
+        (lambda o: {**o, "posterior": {**o["posterior"], "m": [math.nan] * 6}}, "posterior m and V must be finite"),
         (lambda o: {**o, "table": {"latency_s": [0.0], "scale": [0.1, 0.2]}}, "one length"),
         (lambda o: {**o, "metric": "speed"}, "unknown metric"),
     ],
-)
+)  # fmt: skip
 def test_bad_files_fail_clearly(model: ScaleModel, tmp_path, mutate, message):
     path = _write(tmp_path, mutate(model.to_json()))
     with pytest.raises(ModelFileError, match=message) as info:

@@ -13,7 +13,13 @@ from modeling.figures import participant_report
 from modeling.fitting import FitError, fit_user_model
 from modeling.model_file import ScaleModel
 from modeling.optimal import Candidates, WPNormalisation, metric_values
-from modeling.population import PopulationPrior, PriorFileError, fit_participant, fit_population_prior
+from modeling.population import (
+    PopulationPrior,
+    PriorFileError,
+    fit_participant,
+    fit_population_prior,
+    prior_file_path,
+)
 from modeling.published import load_published, published_dir
 
 SHARED = Path(__file__).resolve().parents[2].parent / "shared"
@@ -109,6 +115,17 @@ def test_fit_errors(population: pd.DataFrame, prior: PopulationPrior):
         fit_participant(broken, "u0", prior)
 
 
+def test_a_prior_file_argument_names_a_file_or_the_shipped_prior(prior: PopulationPrior, prior_file: Path):
+    for shipped in (None, "default", Path("default")):
+        assert prior_file_path(shipped) is None
+        _assert_same_prior(PopulationPrior.resolve(shipped), PopulationPrior.default(), rtol=0.0)
+    for named in (str(prior_file), prior_file):
+        assert prior_file_path(named) == prior_file
+        _assert_same_prior(PopulationPrior.resolve(named), prior, rtol=1e-12)
+    with pytest.raises(PriorFileError, match=r"missing\.json: no such population prior file"):
+        PopulationPrior.resolve("missing.json")
+
+
 def _edit_prior_json(path: Path, edit) -> None:
     obj = json.loads(path.read_text())
     edit(obj)
@@ -130,9 +147,9 @@ def _set_v(obj: dict, i: int, j: int, value: float) -> None:
         (lambda p: _edit_prior_json(p, lambda o: o.pop("feature_scaling")), "missing field 'feature_scaling'"),
         (lambda p: _edit_prior_json(p, lambda o: o["prior"].pop("V")), "missing field 'V'"),
         (lambda p: p.write_text(p.read_text().replace('"a": ', '"a": NaN, "_": ', 1)), "non-finite number NaN"),
-        (lambda p: _edit_prior_json(p, lambda o: _set_v(o, 0, 1, o["prior"]["V"][0][1] + 1.0)), "symmetric"),
+        (lambda p: _edit_prior_json(p, lambda o: _set_v(o, 0, 1, o["prior"]["V"][0][1] + 1.0)), "malformed population prior (prior needs m of length 6 and a symmetric 6×6 V)"),
         (lambda p: _edit_prior_json(p, lambda o: o["prior"].update(V=(-np.eye(6)).tolist())), "not positive definite"),
-        (lambda p: _edit_prior_json(p, lambda o: o["prior"].update(m=[0.0] * 5)), "m of length 6"),
+        (lambda p: _edit_prior_json(p, lambda o: o["prior"].update(m=[0.0] * 5)), "prior needs m of length 6"),
         (lambda p: _edit_prior_json(p, lambda o: o.update(metric="speed")), "unknown metric 'speed'"),
         (lambda p: _edit_prior_json(p, lambda o: o.update(w=None)), "metric 'wp' needs w in"),
         (lambda p: _edit_prior_json(p, lambda o: o.update(users=["u1"])), "at least 2 names"),

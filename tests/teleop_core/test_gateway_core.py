@@ -77,7 +77,8 @@ def _greet(core: GatewayCore, now_s: float = 0.0, position: tuple[float, float, 
 def test_commands_leave_exactly_one_delay_after_arrival_with_their_echo_fields() -> None:
     core = _core()
     _greet(core)
-    assert core.release(0.5) == ([], [encode(_state(0, HOME, None))])
+    state = _state(0, HOME, None)
+    assert core.release(0.5) == ([], [Feedback(state, encode(state))])
     arrivals = [1.0, 1.25, 1.5]
     for seq, arrived_s in enumerate(arrivals):
         assert core.on_sample(_sample(seq, 10.0 * seq), arrived_s) == arrived_s + FORWARD_S
@@ -233,9 +234,9 @@ def test_feedback_is_the_payload_that_arrived_after_the_return_delay() -> None:
     payload = encode(state)
     assert core.on_state(state, payload, 2.0) == 2.0 + BACK_S
     assert core.release(2.0 + BACK_S - 1e-9) == ([], [])
-    assert core.release(2.0 + BACK_S) == ([], [payload])
+    _, (feedback,) = core.release(2.0 + BACK_S)
+    assert feedback.payload is payload and feedback.state is state
     assert core.rtt.last_s is None  # a state without an echo measures nothing
-    assert Feedback(state, payload).state is state
 
 
 def test_schedule_policy_switches_on_trial_start_and_re_anchors() -> None:
@@ -377,7 +378,7 @@ def test_an_impossible_echo_is_skipped_and_the_gateway_keeps_going() -> None:
     state = msgspec.structs.replace(_state(1, HOME, command), t_s=1000.0, applied_t_s=900.0)
     core.on_state(state, encode(state), 1.2)
     _, feedback = core.release(1.2)
-    assert feedback == [encode(state)] and core.rtt.last_s is None and core.rtt.skipped == 1
+    assert feedback == [Feedback(state, encode(state))] and core.rtt.last_s is None and core.rtt.skipped == 1
 
 
 def test_commands_carry_the_aligned_orientation_in_the_follower_frame() -> None:

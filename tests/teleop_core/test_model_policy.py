@@ -11,6 +11,8 @@ from __future__ import annotations
 import itertools
 import json
 import subprocess
+import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -21,6 +23,7 @@ from modeling.trials import read_trials
 from teleop_core import keys
 from teleop_core.demo import free_tcp_port, loopback_role_args, telescale_command
 from teleop_core.messages import GatewayStatus
+from teleop_core.roles.gateway import FollowerTaskCheck, FollowerTaskError
 from tests.modeling.modeling_synthetic import synthetic_trials
 
 pytestmark = pytest.mark.timeout(150)
@@ -191,6 +194,36 @@ def test_a_slow_task_check_does_not_hold_up_the_gateways_status(
     sent = [message for _, message in status.items]
     assert len(sent) >= 10 and sent[-1].t_s - sent[0].t_s >= 2.0
     unanswered.clear()
+
+
+def test_a_task_check_that_cannot_be_done_stops_the_gateway_with_the_reason(open_probe, session_name) -> None:
+    """A Zenoh error in the check (here the gateway's session closes under its query) must not end the
+    check's worker unseen, the gateway then relaying nothing for good: the check fails, naming the error."""
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    follower = open_probe(session=session_name, listen=(endpoint,))
+    held: list[object] = []  # the check's queries, unanswered until dropped
+    follower.bus.session.declare_queryable(keys.config(session_name, "follower", "follower"), held.append)
+    follower.bus.declare_alive("follower", "follower")
+    gateway = open_probe(session=session_name, connect=(endpoint,))
+    failed = threading.Event()
+    check = FollowerTaskCheck(gateway.bus, "follower", "cursor2d", on_failure=failed.set)
+    try:
+        deadline_s = time.monotonic() + 30.0
+        while not held and time.monotonic() < deadline_s:
+            time.sleep(0.05)
+        assert held, "the check never queried the follower's configuration"
+        gateway.bus.session.close()
+        held.clear()
+        assert failed.wait(timeout=30.0)
+    finally:
+        check.close()
+    assert not check.verified.is_set()
+    with pytest.raises(FollowerTaskError) as raised:
+        check.raise_if_failed()
+    message = str(raised.value)
+    assert message.startswith(
+        "could not check that follower/follower runs the scale model's task 'cursor2d' (ZError: "
+    ) and message.endswith("); not relaying to a follower of unknown task")
 
 
 def test_the_demo_refuses_a_model_for_another_follower_before_starting_anything(tmp_path: Path) -> None:

@@ -297,6 +297,7 @@ def test_view_shows_the_current_and_next_target_in_m() -> None:
     task = ReachTask(ReachTaskConfig(trials=1, seed=7), SCENE)
     targets_m = task.targets.copy()
     view = task.view()
+    assert task.view() is view  # built once, until a click or a new trial changes it
     assert (view.trial, view.target_index, view.clicks, view.done) == (0, 0, 0, False)
     assert view.target == tuple(targets_m[0]) and view.next_target == tuple(targets_m[1])
     assert view.target_radius == 0.005
