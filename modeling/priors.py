@@ -52,7 +52,7 @@ _BOUNDS += [(-_LOG_BOUND, _LOG_BOUND) if i in _DIAG_IN_TRIL else (None, None) fo
 # swap costs at most that much held-out fit
 _FOLD_FTOL = 1e-6
 # L-BFGS-B's default memory of 10 steps is short for these ill-conditioned 35-parameter fits: a memory
-# as long as θ takes ~30 % fewer evaluations and ends nearer the optimum (measured against tight fits)
+# as long as θ takes ~25 % fewer evaluations and ends nearer the optimum (measured against tight fits)
 _LBFGS_MEMORY = _N_THETA
 _MIN_SCORED_POINTS = 3
 

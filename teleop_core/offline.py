@@ -12,10 +12,10 @@ before the cycle that reads it), then the follower, the leader, and the status.
 Between the cores it does what the live shells and the demo do: the leader keeps only the newest
 feedback and reads it at its next sample (here the state the follower made: no bytes travel, so
 none are encoded or decoded); task events go to the gateway's ``on_task_event`` and, with the
-status, to a ``TrialCollector``, whose rows are those of the live demo. As live, the follower and the gateway
-run before the leader starts (here: from the follower's first state on, so the gateway starts
-following from where the follower is). The run ends when the task is done, when the device has
-nothing more to send, or at ``limit_s``.
+status, to a ``TrialCollector``, whose rows are those of the live demo. As live, the follower and
+the gateway run before the leader starts (here: from the follower's first state on, so the gateway
+starts following from where the follower is). The run ends when the task is done, when the device
+has nothing more to send, or at ``limit_s``.
 """
 
 from __future__ import annotations

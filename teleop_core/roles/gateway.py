@@ -133,7 +133,6 @@ class FollowerTaskCheck:
                     return
                 checked = self._appearances
             error: FollowerTaskError | None = None
-            backend: str | None = None
             try:
                 backend = self._query_backend()
             except FollowerTaskError as exc:
@@ -147,8 +146,7 @@ class FollowerTaskCheck:
                 if self._closed or self._appearances != checked:
                     continue  # the follower appeared again meanwhile: that appearance is checked instead
                 if error is None:
-                    if backend is not None:  # None: closed meanwhile
-                        log.info("%s runs %r, the scale model's task", self._key, backend)
+                    log.info("%s runs %r, the scale model's task", self._key, backend)
                     self.verified.set()
                     continue
                 self._error = error
